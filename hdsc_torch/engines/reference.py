@@ -1,0 +1,72 @@
+"""The reference engine: the tower exactly as defined, by nested autograd.
+
+Every level applies :func:`hdsc_torch.ito.ito_terms` to the *function* x ↦ γ_i/ψ_i(x) — no chain rule, no
+simplification — so this engine is the test oracle of faster ones. Its cost grows about tenfold per level
+(DESIGN section 3): use it for checking, not for rollouts.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import torch
+
+from hdsc_torch.engines import TowerEvaluation
+from hdsc_torch.ito import ito_terms
+
+if TYPE_CHECKING:
+    from hdsc_torch.towers import _Tower
+
+
+class ReferenceEngine:
+    """Nested-autograd evaluation of a barrier or Lyapunov tower."""
+
+    def __init__(self, tower: _Tower):
+        self.tower = tower
+
+    def evaluate(self, x: torch.Tensor, with_lie: bool) -> TowerEvaluation:
+        tower = self.tower
+        x_in = x
+        if not x.requires_grad:
+            x = x.detach().requires_grad_(True)
+        f, G, Sigma = tower.system.dynamics(x)
+        root = tower.root(x)
+        lie, norms = [], []
+        if tower.kind == "barrier":
+            current = root
+            levels = [current]
+        else:
+            L0V, LGV, gV = ito_terms(root, x, f, G, Sigma)
+            lie.append(LGV)
+            norms.append(torch.linalg.vector_norm(gV, dim=1))
+            chi_1 = tower.d - L0V - tower.decay * root
+            if tower.relative_degree == 1:
+                return self._result(x_in, x, [], chi_1, -LGV, lie, norms, with_lie)
+            current = chi_1
+            levels = [current]
+        steps = tower.steps()
+        for i, (weight, alpha) in enumerate(steps):
+            L0B, LGB, gB = ito_terms(weight / current, x, f, G, Sigma)
+            if with_lie:  # ∇(w/ψ) = −(w/ψ²) ∇ψ, so L_G ψ and ‖∇ψ‖ follow without another derivative
+                scale = (current**2 / weight).detach().unsqueeze(1)
+                lie.append(-LGB.detach() * scale)
+                norms.append(torch.linalg.vector_norm(gB.detach() * scale, dim=1))
+            value = alpha(current) - L0B
+            if i == len(steps) - 1:
+                return self._result(x_in, x, levels, value, -LGB, lie, norms, with_lie)
+            levels.append(value)
+            current = value
+        raise AssertionError("unreachable")
+
+    @staticmethod
+    def _result(x_in, x, levels, a, b, lie, norms, with_lie) -> TowerEvaluation:
+        B = x.shape[0]
+        stacked = torch.stack(levels, dim=1) if levels else x.new_zeros(B, 0)
+        return TowerEvaluation(
+            x=x_in,
+            levels=stacked,
+            a=a,
+            b=b,
+            lie_G=torch.stack(lie, dim=1) if with_lie else None,
+            grad_norm=torch.stack(norms, dim=1) if with_lie else None,
+        )

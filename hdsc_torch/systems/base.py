@@ -1,0 +1,188 @@
+"""Control-affine Itô stochastic differential equations.
+
+A system is the SDE
+
+    dx = (f(x) + G(x) u) dt + Σ(x) dW,        x ∈ Rⁿ, u ∈ Rᵐ, W ∈ Rʷ a standard Wiener process,
+
+written batch-first: ``f(x)`` is (B, n), ``G(x)`` is (B, n, m) and ``sigma(x)`` is (B, n, w) for a
+state batch ``x`` of shape (B, n). A user declares a system in a few lines of plain torch:
+
+```python
+class Pendulum(ControlAffineSDE):
+    state_dim, control_dim, noise_dim = 2, 1, 1
+    state_names, control_names = ("theta", "omega"), ("torque",)
+
+    def __init__(self, *, noise: float = 0.1):
+        super().__init__()
+        self.noise = noise
+
+    def f(self, x):
+        return torch.stack([x[:, 1], -torch.sin(x[:, 0])], dim=1)
+
+    def G(self, x):
+        return torch.stack([torch.zeros_like(x[:, 0]), torch.ones_like(x[:, 0])], dim=1)[:, :, None]
+
+    def sigma(self, x):  # any Σ(x); its columns need not lie in the span of G
+        return self.noise * self.G(x)
+```
+
+Everything in hdsc_torch reads Σ through :meth:`ControlAffineSDE.diffusion`, which calls ``sigma(x)``. The
+built-in systems expose their noise level as a float attribute ``sigma`` (``Unicycle(sigma=0.1).sigma``)
+and therefore implement Σ(x) by overriding ``diffusion`` instead.
+
+Samples must not interact: row b of ``f(x)``, ``G(x)``, ``Σ(x)`` may depend on ``x[b]`` only (the towers
+differentiate a batch-sum with autograd). Constructor keyword arguments are stored as attributes of the same
+names; :meth:`ControlAffineSDE.config` reads them back, so a system can be saved as plain data and rebuilt.
+"""
+
+from __future__ import annotations
+
+import inspect
+from typing import Any, ClassVar
+
+import torch
+
+_REGISTRY: dict[str, type[ControlAffineSDE]] = {}
+
+
+class ControlAffineSDE:
+    """Base class of control-affine Itô SDEs ``dx = (f + G u) dt + Σ dW`` (batch-first).
+
+    Subclasses set the class attributes ``state_dim`` (n), ``control_dim`` (m), ``noise_dim`` (w) and
+    implement :meth:`f`, :meth:`G` and :meth:`sigma` (or :meth:`diffusion`). Optional: ``state_names``, ``control_names`` and the
+    control bounds ``u_lo``/``u_hi`` (sequences of m floats, ``None`` = unbounded).
+    """
+
+    state_dim: ClassVar[int]
+    control_dim: ClassVar[int]
+    noise_dim: ClassVar[int]
+    state_names: tuple[str, ...] = ()
+    control_names: tuple[str, ...] = ()
+
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        _REGISTRY[cls.__name__] = cls
+
+    def __init__(self, *, u_lo: tuple[float, ...] | None = None, u_hi: tuple[float, ...] | None = None):
+        for attr in ("state_dim", "control_dim", "noise_dim"):
+            value = getattr(self, attr, None)
+            if not isinstance(value, int) or value < 1:
+                raise ValueError(f"{type(self).__name__}.{attr} must be a positive int, got {value!r}")
+        if not self.state_names:
+            self.state_names = tuple(f"x{i}" for i in range(self.state_dim))
+        if not self.control_names:
+            self.control_names = tuple(f"u{i}" for i in range(self.control_dim))
+        if len(self.state_names) != self.state_dim:
+            raise ValueError(
+                f"state_names must have state_dim={self.state_dim} entries, got {len(self.state_names)}"
+            )
+        if len(self.control_names) != self.control_dim:
+            raise ValueError(
+                f"control_names must have control_dim={self.control_dim} entries, got {len(self.control_names)}"
+            )
+        self.u_lo = self._bound("u_lo", u_lo)
+        self.u_hi = self._bound("u_hi", u_hi)
+        if self.u_lo is not None and self.u_hi is not None and any(
+            lo >= hi for lo, hi in zip(self.u_lo, self.u_hi, strict=True)
+        ):
+            raise ValueError(f"u_lo must be < u_hi elementwise, got u_lo={self.u_lo}, u_hi={self.u_hi}")
+
+    def _bound(self, name: str, value: tuple[float, ...] | None) -> tuple[float, ...] | None:
+        if value is None:
+            return None
+        value = tuple(float(v) for v in value)
+        if len(value) != self.control_dim:
+            raise ValueError(f"{name} must have control_dim={self.control_dim} entries, got {len(value)}")
+        return value
+
+    # -- the model: to be implemented by subclasses -------------------------------------------------
+    def f(self, x: torch.Tensor) -> torch.Tensor:
+        """Drift f(x): (B, n) → (B, n)."""
+        raise NotImplementedError
+
+    def G(self, x: torch.Tensor) -> torch.Tensor:
+        """Control matrix G(x): (B, n) → (B, n, m)."""
+        raise NotImplementedError
+
+    def sigma(self, x: torch.Tensor) -> torch.Tensor:
+        """Diffusion Σ(x): (B, n) → (B, n, w)."""
+        raise NotImplementedError
+
+    def diffusion(self, x: torch.Tensor) -> torch.Tensor:
+        """Σ(x): (B, n) → (B, n, w). Calls :meth:`sigma`; override this instead where ``sigma`` is a noise level."""
+        return self.sigma(x)
+
+    # -- validated access ---------------------------------------------------------------------------
+    def check_state(self, x: torch.Tensor, name: str = "x") -> None:
+        """Raise ValueError unless ``x`` is a finite floating (B, n) tensor."""
+        if not isinstance(x, torch.Tensor):
+            raise ValueError(f"{name} must be a torch.Tensor of shape (B, {self.state_dim}), got {type(x)}")
+        if x.ndim != 2 or x.shape[1] != self.state_dim:
+            raise ValueError(f"{name} must have shape (B, {self.state_dim}), got {tuple(x.shape)}")
+        if not x.is_floating_point():
+            raise ValueError(f"{name} must be a floating-point tensor, got dtype {x.dtype}")
+        finite = torch.isfinite(x).all(dim=1)
+        if not bool(finite.all()):
+            bad = torch.nonzero(~finite).flatten()[:8].tolist()
+            raise ValueError(f"{name} contains NaN or Inf in samples {bad}")
+
+    def dynamics(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Return ``(f, G, Σ)`` at ``x`` (B, n), checked for shape and dtype."""
+        B, n, m, w = x.shape[0], self.state_dim, self.control_dim, self.noise_dim
+        out = []
+        for name, fn, shape in (("f", self.f, (B, n)), ("G", self.G, (B, n, m)), ("sigma", self.diffusion, (B, n, w))):
+            value = fn(x)
+            _check_output(f"{type(self).__name__}.{name}(x)", value, shape, x.dtype)
+            out.append(value)
+        return out[0], out[1], out[2]
+
+    # -- persistence --------------------------------------------------------------------------------
+    def config(self) -> dict[str, Any]:
+        """Plain-data description ``{"class": name, "kwargs": {...}}`` from which :func:`build_system` rebuilds it.
+
+        The keyword arguments are the constructor's, read back from the attributes of the same names.
+        """
+        kwargs = {}
+        for pname, param in inspect.signature(type(self).__init__).parameters.items():
+            if pname == "self" or param.kind in (param.VAR_POSITIONAL, param.VAR_KEYWORD):
+                continue
+            if not hasattr(self, pname):
+                raise ValueError(
+                    f"{type(self).__name__}: constructor argument {pname!r} is not stored as an attribute; "
+                    "store it as self.{pname} so the system can be saved"
+                )
+            kwargs[pname] = _plain(getattr(self, pname))
+        return {"class": type(self).__name__, "kwargs": kwargs}
+
+    def __repr__(self) -> str:
+        kwargs = ", ".join(f"{k}={v!r}" for k, v in self.config()["kwargs"].items())
+        return f"{type(self).__name__}({kwargs})"
+
+
+def _plain(value: Any) -> Any:
+    if isinstance(value, tuple | list):
+        return [_plain(v) for v in value]
+    if isinstance(value, torch.Tensor):
+        return value.tolist()
+    return value
+
+
+def _check_output(what: str, value: Any, shape: tuple[int, ...], dtype: torch.dtype) -> None:
+    if not isinstance(value, torch.Tensor):
+        raise ValueError(f"{what} must return a torch.Tensor of shape {shape}, got {type(value).__name__}")
+    if tuple(value.shape) != shape:
+        raise ValueError(f"{what} must return shape {shape}, got {tuple(value.shape)}")
+    if value.dtype != dtype:
+        raise ValueError(f"{what} must return dtype {dtype} (the dtype of x), got {value.dtype}")
+
+
+def build_system(config: dict[str, Any]) -> ControlAffineSDE:
+    """Rebuild a system from :meth:`ControlAffineSDE.config` output (no code is executed from the data)."""
+    name = config.get("class")
+    if name not in _REGISTRY:
+        raise ValueError(
+            f"unknown system class {name!r}; known: {sorted(_REGISTRY)} "
+            "(import the module that defines a user system before loading)"
+        )
+    kwargs = {k: tuple(v) if isinstance(v, list) else v for k, v in config.get("kwargs", {}).items()}
+    return _REGISTRY[name](**kwargs)

@@ -1,0 +1,306 @@
+"""Barrier and Lyapunov towers (DESIGN sections 2.3 and 2.4): from h or V₀ to one affine QP row.
+
+**Barrier tower**, relative degree r_b ≥ 1, gains γ_0 … γ_{r_b−1} > 0 and class-K α_0 … α_{r_b−1}:
+
+    ψ_0 = h,
+    ψ_{i+1}(x) = α_i(ψ_i(x)) − 𝓛_0(γ_i/ψ_i)(x),                         i = 0 … r_b − 2,
+    ψ_{r_b}(x, u) = α_{r_b−1}(ψ_{r_b−1}) − 𝓛_u(γ_{r_b−1}/ψ_{r_b−1}) = a(x) + b(x)ᵀu ≥ 0.
+
+The state must lie in ∩C_i, i.e. ψ_i(x) > 0 for i < r_b. r_b = 1 is Clark's stochastic reciprocal CBF.
+
+**Lyapunov tower**, relative degree r_l ≥ 1, margin d, weights υ_1 … υ_{r_l−1} > 0, class-K β_1 … β_{r_l−1},
+optional decay c ≥ 0:
+
+    χ_1 = d − 𝓛_0 V_0 − c V_0                   (r_l ≥ 2;  for r_l = 1: χ_1(x, u) = d − 𝓛_u V_0 − c V_0),
+    χ_{i+1} = β_i(χ_i) − 𝓛_0(υ_i/χ_i),            i = 1 … r_l − 2,
+    χ_{r_l}(x, u) = β_{r_l−1}(χ_{r_l−1}) − 𝓛_u(υ_{r_l−1}/χ_{r_l−1}) = c(x) + e(x)ᵀu,
+
+the row that the QP relaxes with a slack. The state must satisfy χ_i(x) > 0 for i < r_l.
+
+Both towers are ``nn.Module``s whose learnable parameters (log γ_i or log υ_i, the class-K gains, d) receive
+gradients from the rows; the rows are differentiable with respect to x as well. They compute in float64 by
+default (DESIGN section 3: the reciprocal chain makes |b| tiny next to |a|; float32 loses the row).
+
+How the rows are computed is an *engine*, chosen with ``engine=``: ``"reference"`` is plain nested autograd
+(:mod:`hdsc_torch.engines.reference`), exact and exponential in the relative degree.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from typing import Literal
+
+import torch
+from torch import nn
+
+from hdsc_torch.classk import ClassK, as_class_k
+from hdsc_torch.engines import TowerEvaluation, make_engine
+from hdsc_torch.systems.base import ControlAffineSDE
+
+#: ∇ψ_i·G counts as zero where ‖∇ψ_i·G‖ ≤ this × ‖∇ψ_i‖ ‖G‖ (plus an absolute floor).
+RELATIVE_DEGREE_TOL = 1e-9
+
+Scalar = float | int | torch.Tensor
+
+
+class _Tower(nn.Module):
+    """What both towers share: the system, the root function, the chain of reciprocal steps, an engine."""
+
+    kind: Literal["barrier", "lyapunov"]
+    level_symbol: str
+
+    def __init__(
+        self,
+        system: ControlAffineSDE,
+        root: Callable[[torch.Tensor], torch.Tensor],
+        relative_degree: int,
+        weights: Sequence[Scalar] | Scalar,
+        class_k: Sequence[ClassK | Scalar] | ClassK | Scalar,
+        n_steps: int,
+        names: tuple[str, str, str],
+        engine: str,
+        dtype: torch.dtype,
+    ):
+        super().__init__()
+        if not isinstance(system, ControlAffineSDE):
+            raise ValueError(f"system must be a ControlAffineSDE, got {type(system).__name__}")
+        if not callable(root):
+            raise ValueError(f"{names[0]} must be a callable (B, n) → (B,), got {type(root).__name__}")
+        if isinstance(relative_degree, bool) or not isinstance(relative_degree, int) or relative_degree < 1:
+            raise ValueError(f"relative_degree must be an int >= 1, got {relative_degree!r}")
+        if dtype not in (torch.float32, torch.float64):
+            raise ValueError(f"dtype must be torch.float64 or torch.float32, got {dtype}")
+        root_name, weight_name, classk_name = names
+        self.system = system
+        self.relative_degree = relative_degree
+        self.dtype = dtype
+        if isinstance(root, nn.Module):
+            self.root_module = root  # registered: its parameters are part of the tower
+        self._root = root
+        self._root_name = root_name
+        w = _positive_vector(weights, n_steps, weight_name, dtype)
+        self.log_weights = nn.Parameter(w.log())
+        self.class_k = nn.ModuleList(_class_k_list(class_k, n_steps, classk_name, dtype))
+        self._weight_name = weight_name
+        self.engine_name = engine
+        self._engine = make_engine(engine, self)
+        self._relative_degree_checked = False
+
+    # -- what engines read ------------------------------------------------------------------------
+    def root(self, x: torch.Tensor) -> torch.Tensor:
+        """h(x) or V_0(x) (B,), shape- and dtype-checked."""
+        value = self._root(x)
+        if not isinstance(value, torch.Tensor) or tuple(value.shape) != (x.shape[0],):
+            shape = tuple(value.shape) if isinstance(value, torch.Tensor) else type(value).__name__
+            raise ValueError(f"{self._root_name}(x) must return a tensor of shape ({x.shape[0]},), got {shape}")
+        if value.dtype != x.dtype:
+            raise ValueError(f"{self._root_name}(x) must return dtype {x.dtype} (the dtype of x), got {value.dtype}")
+        return value
+
+    def weights(self) -> torch.Tensor:
+        """The positive reciprocal weights (γ_i or υ_i), shape (n_steps,)."""
+        return self.log_weights.exp()
+
+    def steps(self) -> list[tuple[torch.Tensor, ClassK]]:
+        """``[(weight_i, class-K_i)]`` of the reciprocal steps, bottom to top."""
+        return list(zip(self.weights().unbind(0), self.class_k, strict=True))
+
+    # -- public API -------------------------------------------------------------------------------
+    def evaluate(self, x: torch.Tensor) -> TowerEvaluation:
+        """Levels and the top row at ``x`` (B, n), validated (see :meth:`levels`, :meth:`constraint`)."""
+        x = self._prepare(x)
+        check_lie = not self._relative_degree_checked
+        ev = self._engine.evaluate(x, with_lie=check_lie)
+        self._check_levels(ev.levels)
+        if check_lie:
+            self._check_relative_degree(ev)
+            self._relative_degree_checked = True
+        return ev
+
+    def levels(self, x: torch.Tensor) -> torch.Tensor:
+        """The tower's levels below the top row at ``x`` (B, n), one column per level."""
+        return self.evaluate(x).levels
+
+    def constraint(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The top row ``(a, b)``: a (B,), b (B, m), meaning a + bᵀu ≥ 0."""
+        ev = self.evaluate(x)
+        return ev.a, ev.b
+
+    def check_relative_degree(self, x: torch.Tensor) -> None:
+        """Raise ValueError if the declared relative degree contradicts the system at the states ``x``."""
+        self._check_relative_degree(self._engine.evaluate(self._prepare(x), with_lie=True))
+        self._relative_degree_checked = True
+
+    # -- validation -------------------------------------------------------------------------------
+    def _prepare(self, x: torch.Tensor) -> torch.Tensor:
+        self.system.check_state(x)
+        return x.to(self.dtype)
+
+    def _level_name(self, i: int) -> str:
+        raise NotImplementedError
+
+    def _check_levels(self, levels: torch.Tensor) -> None:
+        bad = ~(levels > 0)
+        if bool(bad.any()):
+            sample, level = (int(v) for v in torch.nonzero(bad)[0])
+            count = int(bad.any(dim=1).sum())
+            raise ValueError(
+                f"state outside the tower's domain: {self._level_name(level)}(x) = "
+                f"{float(levels[sample, level]):.6g} is not > 0 at sample {sample} "
+                f"({count} of {levels.shape[0]} samples are outside)"
+            )
+
+    def _check_relative_degree(self, ev: TowerEvaluation) -> None:
+        assert ev.lie_G is not None and ev.grad_norm is not None
+        G = self.system.G(ev.x)
+        g_norm = torch.linalg.matrix_norm(G.detach()).unsqueeze(1)  # (B, 1)
+        lie = torch.linalg.vector_norm(ev.lie_G.detach(), dim=2)  # (B, P)
+        scale = ev.grad_norm.detach() * g_norm
+        zero = lie <= RELATIVE_DEGREE_TOL * scale + 1e-300
+        names = self._lie_names()
+        r = self.relative_degree
+        for i, name in enumerate(names[:-1]):
+            if not bool(zero[:, i].all()):
+                s = int(torch.nonzero(~zero[:, i])[0])
+                raise ValueError(
+                    f"relative_degree={r} contradicts the system: ∇{name}·G must vanish below the top, "
+                    f"but |∇{name}·G| = {float(lie[s, i]):.3g} at sample {s} (the relative degree is {i + 1} "
+                    "or the function is wrong)"
+                )
+        b_zero = torch.linalg.vector_norm(ev.b.detach(), dim=1) <= RELATIVE_DEGREE_TOL * (
+            torch.linalg.vector_norm(ev.a.detach().unsqueeze(1), dim=1) + 1e-300
+        )
+        if bool(zero[:, -1].all()) or bool(b_zero.all()):
+            raise ValueError(
+                f"relative_degree={r} contradicts the system: the top row has b ≡ 0 (∇{names[-1]}·G = 0 "
+                f"at all {ev.b.shape[0]} states); the relative degree is higher than {r}, or the states "
+                "have no control authority"
+            )
+
+    def _lie_names(self) -> list[str]:
+        raise NotImplementedError
+
+
+class BarrierTower(_Tower):
+    """Stochastic reciprocal barrier tower of relative degree r_b (DESIGN 2.3); the top row is hard in the QP.
+
+    Args:
+        system: the control-affine SDE.
+        h: callable (B, n) → (B,), the safe set {h > 0}; an ``nn.Module`` h contributes its parameters.
+        relative_degree: r_b ≥ 1.
+        gamma: r_b positive weights γ_0 … γ_{r_b−1} (a single float is repeated).
+        alpha: r_b class-K modules α_0 … α_{r_b−1}, or floats k meaning ``Linear(k)`` (a single one is repeated).
+        engine: ``"reference"`` (nested autograd).
+        dtype: computation dtype, float64 by default.
+    """
+
+    kind = "barrier"
+
+    def __init__(
+        self,
+        system: ControlAffineSDE,
+        h: Callable[[torch.Tensor], torch.Tensor],
+        relative_degree: int,
+        gamma: Sequence[Scalar] | Scalar = 1.0,
+        alpha: Sequence[ClassK | Scalar] | ClassK | Scalar = 1.0,
+        *,
+        engine: str = "reference",
+        dtype: torch.dtype = torch.float64,
+    ):
+        r = relative_degree if isinstance(relative_degree, int) else 0
+        super().__init__(system, h, relative_degree, gamma, alpha, max(r, 1), ("h", "gamma", "alpha"), engine, dtype)
+
+    @property
+    def gamma(self) -> torch.Tensor:
+        """γ_0 … γ_{r_b−1} (r_b,)."""
+        return self.weights()
+
+    def _level_name(self, i: int) -> str:
+        return f"psi_{i}"
+
+    def _lie_names(self) -> list[str]:
+        return [f"psi_{i}" for i in range(self.relative_degree)]
+
+
+class LyapunovTower(_Tower):
+    """Stochastic Lyapunov tower of relative degree r_l (DESIGN 2.4); the top row is relaxed in the QP.
+
+    Args:
+        system: the control-affine SDE.
+        V: callable (B, n) → (B,), the Lyapunov candidate V_0 ≥ 0.
+        relative_degree: r_l ≥ 1.
+        upsilon: r_l − 1 positive weights υ_1 … υ_{r_l−1} (a single float is repeated; unused for r_l = 1).
+        beta: r_l − 1 class-K modules β_1 … β_{r_l−1} or floats (a single one is repeated).
+        d: the margin of χ_1 = d − 𝓛_0 V_0 − c V_0 (learnable).
+        decay: c ≥ 0, a fixed requested decay rate (default 0, the paper's form).
+        engine, dtype: as for :class:`BarrierTower`.
+    """
+
+    kind = "lyapunov"
+
+    def __init__(
+        self,
+        system: ControlAffineSDE,
+        V: Callable[[torch.Tensor], torch.Tensor],
+        relative_degree: int,
+        upsilon: Sequence[Scalar] | Scalar = 1.0,
+        beta: Sequence[ClassK | Scalar] | ClassK | Scalar = 1.0,
+        d: Scalar = 0.0,
+        *,
+        decay: float = 0.0,
+        engine: str = "reference",
+        dtype: torch.dtype = torch.float64,
+    ):
+        r = relative_degree if isinstance(relative_degree, int) else 1
+        super().__init__(system, V, relative_degree, upsilon, beta, r - 1, ("V", "upsilon", "beta"), engine, dtype)
+        d_value = float(d.detach()) if isinstance(d, torch.Tensor) else d
+        if isinstance(d_value, bool) or not isinstance(d_value, float | int) or not math.isfinite(d_value):
+            raise ValueError(f"d must be a finite float, got {d!r}")
+        if not (isinstance(decay, float | int) and math.isfinite(decay) and decay >= 0):
+            raise ValueError(f"decay must be a finite float >= 0, got {decay!r}")
+        self.d = nn.Parameter(torch.tensor(float(d_value), dtype=dtype))
+        self.decay = float(decay)
+
+    @property
+    def upsilon(self) -> torch.Tensor:
+        """υ_1 … υ_{r_l−1} (r_l − 1,)."""
+        return self.weights()
+
+    def _level_name(self, i: int) -> str:
+        return f"chi_{i + 1}"
+
+    def _lie_names(self) -> list[str]:
+        return ["V_0"] + [f"chi_{i}" for i in range(1, self.relative_degree)]
+
+
+def _positive_vector(values: Sequence[Scalar] | Scalar, n: int, name: str, dtype: torch.dtype) -> torch.Tensor:
+    if isinstance(values, torch.Tensor) and values.ndim == 0:
+        values = float(values.detach())
+    if isinstance(values, float | int) and not isinstance(values, bool):
+        values = [values] * n
+    if isinstance(values, torch.Tensor):
+        values = values.detach().flatten().tolist()
+    try:
+        values = [float(v.detach()) if isinstance(v, torch.Tensor) else float(v) for v in values]
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be {n} positive floats, got {values!r}") from None
+    if len(values) != n:
+        raise ValueError(f"{name} must have {n} entries (one per level), got {len(values)}")
+    for i, v in enumerate(values):
+        if not (math.isfinite(v) and v > 0):
+            raise ValueError(f"{name}[{i}] must be a finite float > 0, got {v}")
+    return torch.tensor(values, dtype=dtype)
+
+
+def _class_k_list(values: Sequence[ClassK | Scalar] | ClassK | Scalar, n: int, name: str, dtype: torch.dtype):
+    if isinstance(values, ClassK):
+        import copy
+
+        values = [values] + [copy.deepcopy(values) for _ in range(n - 1)]
+    elif isinstance(values, float | int | torch.Tensor) and not isinstance(values, bool):
+        values = [values] * n
+    values = list(values)
+    if len(values) != n:
+        raise ValueError(f"{name} must have {n} entries (one per level), got {len(values)}")
+    return [as_class_k(v, f"{name}[{i}]", dtype) for i, v in enumerate(values)]
