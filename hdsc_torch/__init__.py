@@ -1,8 +1,24 @@
-"""hdsc_torch: high-relative-degree stochastic control barrier and Lyapunov functions in PyTorch."""
+"""hdsc_torch: high-relative-degree stochastic control barrier and Lyapunov functions in PyTorch.
 
-from hdsc_torch import classk, systems
+Data flows one way: system (f, G, Σ) → towers (ψ_i, χ_i) → QP rows → safe control → simulator.
+"""
+
+from hdsc_torch import classk, functions, qp, systems
 from hdsc_torch.ito import generator
+from hdsc_torch.layer import InfeasibleQPError, SafetyLayer, SafetyResult, load_safety_layer
 from hdsc_torch.towers import BarrierTower, LyapunovTower
 
-__all__ = ["BarrierTower", "LyapunovTower", "classk", "generator", "systems"]
+__all__ = [
+    "BarrierTower",
+    "InfeasibleQPError",
+    "LyapunovTower",
+    "SafetyLayer",
+    "SafetyResult",
+    "classk",
+    "functions",
+    "generator",
+    "load_safety_layer",
+    "qp",
+    "systems",
+]
 __version__ = "0.1.0"

@@ -41,7 +41,9 @@ class ClassK(nn.Module):
             value = gains[name]
             value = float(value.detach()) if isinstance(value, torch.Tensor) else float(value)
             if not (math.isfinite(value) and value > 0):
-                raise ValueError(f"{type(self).__name__}: gain {name} must be a finite float > 0, got {value}")
+                raise ValueError(
+                    f"{type(self).__name__}: gain {name} must be a finite float > 0, got {value}"
+                )
             self.register_parameter(f"log_{name}", nn.Parameter(torch.tensor(math.log(value), dtype=dtype)))
         self._check_class_k()
 
@@ -69,7 +71,7 @@ class ClassK(nn.Module):
             raise ValueError(f"{type(self).__name__}: α must be strictly increasing on [0, 100]")
 
     def config(self) -> dict[str, Any]:
-        return {"class": type(self).__name__, "kwargs": {k: float(v) for k, v in self.gains().items()}}
+        return {"class": type(self).__name__, "kwargs": {k: float(v.detach()) for k, v in self.gains().items()}}
 
     def extra_repr(self) -> str:
         return ", ".join(f"{k}={float(v.detach()):.4g}" for k, v in self.gains().items())

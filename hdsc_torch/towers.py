@@ -93,9 +93,13 @@ class _Tower(nn.Module):
         value = self._root(x)
         if not isinstance(value, torch.Tensor) or tuple(value.shape) != (x.shape[0],):
             shape = tuple(value.shape) if isinstance(value, torch.Tensor) else type(value).__name__
-            raise ValueError(f"{self._root_name}(x) must return a tensor of shape ({x.shape[0]},), got {shape}")
+            raise ValueError(
+                f"{self._root_name}(x) must return a tensor of shape ({x.shape[0]},), got {shape}"
+            )
         if value.dtype != x.dtype:
-            raise ValueError(f"{self._root_name}(x) must return dtype {x.dtype} (the dtype of x), got {value.dtype}")
+            raise ValueError(
+                f"{self._root_name}(x) must return dtype {x.dtype} (the dtype of x), got {value.dtype}"
+            )
         return value
 
     def weights(self) -> torch.Tensor:
@@ -107,12 +111,17 @@ class _Tower(nn.Module):
         return list(zip(self.weights().unbind(0), self.class_k, strict=True))
 
     # -- public API -------------------------------------------------------------------------------
-    def evaluate(self, x: torch.Tensor) -> TowerEvaluation:
-        """Levels and the top row at ``x`` (B, n), validated (see :meth:`levels`, :meth:`constraint`)."""
+    def evaluate(self, x: torch.Tensor, *, validate: bool = True) -> TowerEvaluation:
+        """Levels and the top row at ``x`` (B, n) (see :meth:`levels`, :meth:`constraint`).
+
+        With ``validate=False`` a state outside the domain (some level ≤ 0) is not an error: its row is then
+        meaningless, and the caller must mask it with ``(levels > 0).all(1)`` (closed-loop rollouts do).
+        """
         x = self._prepare(x)
         check_lie = not self._relative_degree_checked
         ev = self._engine.evaluate(x, with_lie=check_lie)
-        self._check_levels(ev.levels)
+        if validate:
+            self._check_levels(ev.levels)
         if check_lie:
             self._check_relative_degree(ev)
             self._relative_degree_checked = True
@@ -127,10 +136,35 @@ class _Tower(nn.Module):
         ev = self.evaluate(x)
         return ev.a, ev.b
 
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Same as :meth:`constraint`."""
+        return self.constraint(x)
+
     def check_relative_degree(self, x: torch.Tensor) -> None:
         """Raise ValueError if the declared relative degree contradicts the system at the states ``x``."""
         self._check_relative_degree(self._engine.evaluate(self._prepare(x), with_lie=True))
         self._relative_degree_checked = True
+
+    # -- persistence ------------------------------------------------------------------------------
+    def config(self) -> dict:
+        """Plain data that, with the system, rebuilds this tower (see :func:`build_tower`)."""
+        if not hasattr(self._root, "config"):
+            raise ValueError(
+                f"{self._root_name} is a {type(self._root).__name__}, which cannot be saved as data: use a "
+                "hdsc_torch.functions.StateFunction (e.g. Ball, QuadraticLyapunov) or subclass it"
+            )
+        config = {
+            "kind": self.kind,
+            "function": self._root.config(),
+            "relative_degree": self.relative_degree,
+            self._weight_name: self.weights().detach().tolist(),
+            "class_k": [k.config() for k in self.class_k],
+            "engine": self.engine_name,
+            "dtype": str(self.dtype).removeprefix("torch."),
+        }
+        if self.kind == "lyapunov":
+            config.update(d=float(self.d.detach()), decay=self.decay)
+        return config
 
     # -- validation -------------------------------------------------------------------------------
     def _prepare(self, x: torch.Tensor) -> torch.Tensor:
@@ -147,7 +181,7 @@ class _Tower(nn.Module):
             count = int(bad.any(dim=1).sum())
             raise ValueError(
                 f"state outside the tower's domain: {self._level_name(level)}(x) = "
-                f"{float(levels[sample, level]):.6g} is not > 0 at sample {sample} "
+                f"{float(levels[sample, level].detach()):.6g} is not > 0 at sample {sample} "
                 f"({count} of {levels.shape[0]} samples are outside)"
             )
 
@@ -168,10 +202,7 @@ class _Tower(nn.Module):
                     f"but |∇{name}·G| = {float(lie[s, i]):.3g} at sample {s} (the relative degree is {i + 1} "
                     "or the function is wrong)"
                 )
-        b_zero = torch.linalg.vector_norm(ev.b.detach(), dim=1) <= RELATIVE_DEGREE_TOL * (
-            torch.linalg.vector_norm(ev.a.detach().unsqueeze(1), dim=1) + 1e-300
-        )
-        if bool(zero[:, -1].all()) or bool(b_zero.all()):
+        if bool(zero[:, -1].all()):
             raise ValueError(
                 f"relative_degree={r} contradicts the system: the top row has b ≡ 0 (∇{names[-1]}·G = 0 "
                 f"at all {ev.b.shape[0]} states); the relative degree is higher than {r}, or the states "
@@ -190,7 +221,7 @@ class BarrierTower(_Tower):
         h: callable (B, n) → (B,), the safe set {h > 0}; an ``nn.Module`` h contributes its parameters.
         relative_degree: r_b ≥ 1.
         gamma: r_b positive weights γ_0 … γ_{r_b−1} (a single float is repeated).
-        alpha: r_b class-K modules α_0 … α_{r_b−1}, or floats k meaning ``Linear(k)`` (a single one is repeated).
+        alpha: r_b class-K modules α_0 … α_{r_b−1}, or floats k meaning ``Linear(k)`` (one is repeated).
         engine: ``"reference"`` (nested autograd).
         dtype: computation dtype, float64 by default.
     """
@@ -209,7 +240,9 @@ class BarrierTower(_Tower):
         dtype: torch.dtype = torch.float64,
     ):
         r = relative_degree if isinstance(relative_degree, int) else 0
-        super().__init__(system, h, relative_degree, gamma, alpha, max(r, 1), ("h", "gamma", "alpha"), engine, dtype)
+        super().__init__(
+            system, h, relative_degree, gamma, alpha, max(r, 1), ("h", "gamma", "alpha"), engine, dtype
+        )
 
     @property
     def gamma(self) -> torch.Tensor:
@@ -253,7 +286,9 @@ class LyapunovTower(_Tower):
         dtype: torch.dtype = torch.float64,
     ):
         r = relative_degree if isinstance(relative_degree, int) else 1
-        super().__init__(system, V, relative_degree, upsilon, beta, r - 1, ("V", "upsilon", "beta"), engine, dtype)
+        super().__init__(
+            system, V, relative_degree, upsilon, beta, r - 1, ("V", "upsilon", "beta"), engine, dtype
+        )
         d_value = float(d.detach()) if isinstance(d, torch.Tensor) else d
         if isinstance(d_value, bool) or not isinstance(d_value, float | int) or not math.isfinite(d_value):
             raise ValueError(f"d must be a finite float, got {d!r}")
@@ -274,7 +309,9 @@ class LyapunovTower(_Tower):
         return ["V_0"] + [f"chi_{i}" for i in range(1, self.relative_degree)]
 
 
-def _positive_vector(values: Sequence[Scalar] | Scalar, n: int, name: str, dtype: torch.dtype) -> torch.Tensor:
+def _positive_vector(
+    values: Sequence[Scalar] | Scalar, n: int, name: str, dtype: torch.dtype
+) -> torch.Tensor:
     if isinstance(values, torch.Tensor) and values.ndim == 0:
         values = float(values.detach())
     if isinstance(values, float | int) and not isinstance(values, bool):
@@ -304,3 +341,39 @@ def _class_k_list(values: Sequence[ClassK | Scalar] | ClassK | Scalar, n: int, n
     if len(values) != n:
         raise ValueError(f"{name} must have {n} entries (one per level), got {len(values)}")
     return [as_class_k(v, f"{name}[{i}]", dtype) for i, v in enumerate(values)]
+
+
+def build_tower(config: dict, system: ControlAffineSDE) -> BarrierTower | LyapunovTower:
+    """Rebuild a tower from :meth:`BarrierTower.config` / :meth:`LyapunovTower.config` (data only).
+
+    Also the form written by hand in YAML configs: ``engine`` and ``dtype`` may be left out, and the
+    class-K functions may be given as ``alpha``/``beta`` (floats k for ``Linear(k)`` or ``{class, kwargs}``).
+    """
+    from hdsc_torch.classk import build_class_k
+    from hdsc_torch.functions import build_function
+
+    kind = config.get("kind", "barrier")
+    dtypes = {"float64": torch.float64, "float32": torch.float32}
+    if config.get("dtype", "float64") not in dtypes:
+        raise ValueError(f"dtype must be one of {sorted(dtypes)}, got {config['dtype']!r}")
+    dtype = dtypes[config.get("dtype", "float64")]
+    class_k = config.get("class_k", config.get("alpha" if kind == "barrier" else "beta", 1.0))
+    if isinstance(class_k, list):
+        class_k = [build_class_k(c, dtype) if isinstance(c, dict) else c for c in class_k]
+    elif isinstance(class_k, dict):
+        class_k = build_class_k(class_k, dtype)
+    function = build_function(config["function"])
+    common = {"dtype": dtype}
+    if "engine" in config:
+        common["engine"] = config["engine"]
+    r = config["relative_degree"]
+    if kind == "barrier":
+        return BarrierTower(system, function, r, config.get("gamma", 1.0), class_k, **common)
+    if kind == "lyapunov":
+        upsilon = config.get("upsilon", 1.0)
+        if r == 1:
+            upsilon, class_k = 1.0, 1.0
+        return LyapunovTower(
+            system, function, r, upsilon, class_k, config.get("d", 0.0), decay=config.get("decay", 0.0), **common
+        )
+    raise ValueError(f"tower kind must be 'barrier' or 'lyapunov', got {kind!r}")

@@ -49,8 +49,8 @@ class ControlAffineSDE:
     """Base class of control-affine Itô SDEs ``dx = (f + G u) dt + Σ dW`` (batch-first).
 
     Subclasses set the class attributes ``state_dim`` (n), ``control_dim`` (m), ``noise_dim`` (w) and
-    implement :meth:`f`, :meth:`G` and :meth:`sigma` (or :meth:`diffusion`). Optional: ``state_names``, ``control_names`` and the
-    control bounds ``u_lo``/``u_hi`` (sequences of m floats, ``None`` = unbounded).
+    implement :meth:`f`, :meth:`G` and :meth:`sigma` (or :meth:`diffusion`). Optional: ``state_names``,
+    ``control_names`` and the control bounds ``u_lo``/``u_hi`` (sequences of m floats, ``None`` = unbounded).
     """
 
     state_dim: ClassVar[int]
@@ -78,12 +78,15 @@ class ControlAffineSDE:
             )
         if len(self.control_names) != self.control_dim:
             raise ValueError(
-                f"control_names must have control_dim={self.control_dim} entries, got {len(self.control_names)}"
+                f"control_names must have control_dim={self.control_dim} entries, "
+                f"got {len(self.control_names)}"
             )
         self.u_lo = self._bound("u_lo", u_lo)
         self.u_hi = self._bound("u_hi", u_hi)
-        if self.u_lo is not None and self.u_hi is not None and any(
-            lo >= hi for lo, hi in zip(self.u_lo, self.u_hi, strict=True)
+        if (
+            self.u_lo is not None
+            and self.u_hi is not None
+            and any(lo >= hi for lo, hi in zip(self.u_lo, self.u_hi, strict=True))
         ):
             raise ValueError(f"u_lo must be < u_hi elementwise, got u_lo={self.u_lo}, u_hi={self.u_hi}")
 
@@ -109,7 +112,7 @@ class ControlAffineSDE:
         raise NotImplementedError
 
     def diffusion(self, x: torch.Tensor) -> torch.Tensor:
-        """Σ(x): (B, n) → (B, n, w). Calls :meth:`sigma`; override this instead where ``sigma`` is a noise level."""
+        """Σ(x): (B, n) → (B, n, w). Calls :meth:`sigma`; override it where ``sigma`` is a noise level."""
         return self.sigma(x)
 
     # -- validated access ---------------------------------------------------------------------------
@@ -130,7 +133,11 @@ class ControlAffineSDE:
         """Return ``(f, G, Σ)`` at ``x`` (B, n), checked for shape and dtype."""
         B, n, m, w = x.shape[0], self.state_dim, self.control_dim, self.noise_dim
         out = []
-        for name, fn, shape in (("f", self.f, (B, n)), ("G", self.G, (B, n, m)), ("sigma", self.diffusion, (B, n, w))):
+        for name, fn, shape in (
+            ("f", self.f, (B, n)),
+            ("G", self.G, (B, n, m)),
+            ("sigma", self.diffusion, (B, n, w)),
+        ):
             value = fn(x)
             _check_output(f"{type(self).__name__}.{name}(x)", value, shape, x.dtype)
             out.append(value)
@@ -138,7 +145,7 @@ class ControlAffineSDE:
 
     # -- persistence --------------------------------------------------------------------------------
     def config(self) -> dict[str, Any]:
-        """Plain-data description ``{"class": name, "kwargs": {...}}`` from which :func:`build_system` rebuilds it.
+        """Plain data ``{"class": name, "kwargs": {...}}`` from which :func:`build_system` rebuilds it.
 
         The keyword arguments are the constructor's, read back from the attributes of the same names.
         """

@@ -48,7 +48,9 @@ class ElasticTwoLink(ControlAffineSDE):
         for name, value in (("xi", xi), ("sigma", sigma)):
             if value < 0:
                 raise ValueError(f"{name} must be >= 0, got {value}")
-        self.J1, self.J2, self.Jm, self.k, self.xi, self.sigma = (float(v) for v in (J1, J2, Jm, k, xi, sigma))
+        self.J1, self.J2, self.Jm, self.k, self.xi, self.sigma = (
+            float(v) for v in (J1, J2, Jm, k, xi, sigma)
+        )
 
     def f(self, x: torch.Tensor) -> torch.Tensor:
         th1, th2, th1m, th2m, dth1, dth2, dth1m, dth2m = x.unbind(dim=1)

@@ -1,0 +1,29 @@
+# The paper's 2-D car with one obstacle (DESIGN 2.7), HDSCLF-CBF controller, r_b = r_l = 2.
+# Start (0, 0) heading 0 (along +y) at v0 = 1.0 m/s (v > 0: steering has no authority at v = 0); goal (4, 4).
+layer:
+  system:
+    class: Unicycle
+    kwargs: {sigma: 0.1}
+  barriers:
+    - function: {class: Ball, kwargs: {center: [3.0, 2.5], radius: 0.6, dims: [0, 1], safe: outside}}
+      relative_degree: 2
+      gamma: [1.0, 1.0]
+      alpha: [2.0, 2.0]
+  lyapunov:
+    function: {class: QuadraticLyapunov, kwargs: {goal: [4.0, 4.0], dims: [0, 1], weight: 0.5}}
+    relative_degree: 2
+    upsilon: [1.0]
+    beta: [1.0]
+    d: 0.0
+  Q: [1000.0, 10.0]
+  p: 1000.0
+  u_lo: [-10.0, -3.0]
+  u_hi: [10.0, 3.0]
+  backend: exact
+  mode: elastic
+simulation:
+  x0: [0.0, 0.0, 0.0, 1.0]
+  T: 8.0
+  dt: 0.01
+  trajectories: 32
+  seed: 0

@@ -1,0 +1,106 @@
+"""Barrier and Lyapunov candidate functions that can be saved as plain data.
+
+A tower accepts any callable h or V_0: (B, n) → (B,). To save a safety layer to a file and load it
+elsewhere without executing code from that file, the functions must be described by data: the modules
+here are, and a user adds one by subclassing :class:`StateFunction` (its constructor keyword arguments
+stored as attributes of the same names, as for systems).
+
+| function             | value                                   | use                                  |
+|----------------------|-----------------------------------------|--------------------------------------|
+| ``Ball(..., safe="outside")`` | ‖x_I − c‖² − r²                | a circular obstacle (DESIGN 2.6.1)   |
+| ``Ball(..., safe="inside")``  | r² − ‖x_I − c‖²                | stay in a ball, e.g. h = π² − θ₁²    |
+| ``QuadraticLyapunov``         | w ‖x_I − g‖²                   | V_0 of a goal g (w = ½ in the paper) |
+
+x_I are the state components with indices ``dims``.
+"""
+
+from __future__ import annotations
+
+import inspect
+from collections.abc import Sequence
+from typing import Any, Literal
+
+import torch
+from torch import nn
+
+_REGISTRY: dict[str, type[StateFunction]] = {}
+
+
+class StateFunction(nn.Module):
+    """A scalar function of the state, (B, n) → (B,), with a plain-data :meth:`config`."""
+
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        _REGISTRY[cls.__name__] = cls
+
+    def config(self) -> dict[str, Any]:
+        kwargs = {}
+        for name, param in inspect.signature(type(self).__init__).parameters.items():
+            if name == "self" or param.kind in (param.VAR_POSITIONAL, param.VAR_KEYWORD):
+                continue
+            value = getattr(self, name)
+            kwargs[name] = value.tolist() if isinstance(value, torch.Tensor) else value
+        return {"class": type(self).__name__, "kwargs": kwargs}
+
+
+def build_function(config: dict[str, Any]) -> StateFunction:
+    """Rebuild a :class:`StateFunction` from its :meth:`StateFunction.config`."""
+    name = config.get("class")
+    if name not in _REGISTRY:
+        raise ValueError(
+            f"unknown state function {name!r}; known: {sorted(_REGISTRY)} "
+            "(import the module that defines a user function before loading)"
+        )
+    return _REGISTRY[name](**config.get("kwargs", {}))
+
+
+def _vector(name: str, value: Sequence[float], size: int | None = None) -> list[float]:
+    try:
+        values = [float(v) for v in value]
+    except TypeError:
+        raise ValueError(f"{name} must be a sequence of floats, got {value!r}") from None
+    if size is not None and len(values) != size:
+        raise ValueError(f"{name} must have {size} entries (one per index in dims), got {len(values)}")
+    return values
+
+
+class Ball(StateFunction):
+    """h(x) = ±(‖x_I − c‖² − r²): keep the state outside (an obstacle) or inside a ball."""
+
+    def __init__(
+        self,
+        center: Sequence[float],
+        radius: float,
+        dims: Sequence[int] = (0, 1),
+        safe: Literal["outside", "inside"] = "outside",
+    ):
+        super().__init__()
+        self.dims = [int(d) for d in dims]
+        self.center = _vector("center", center, len(self.dims))
+        if not float(radius) > 0:
+            raise ValueError(f"radius must be > 0, got {radius}")
+        if safe not in ("outside", "inside"):
+            raise ValueError(f"safe must be 'outside' or 'inside', got {safe!r}")
+        self.radius, self.safe = float(radius), safe
+        self.register_buffer("_c", torch.tensor(self.center, dtype=torch.float64), persistent=False)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        dist2 = ((x[:, self.dims] - self._c.to(x.dtype)) ** 2).sum(dim=1)
+        value = dist2 - self.radius**2
+        return value if self.safe == "outside" else -value
+
+
+class QuadraticLyapunov(StateFunction):
+    """V_0(x) = w ‖x_I − g‖²."""
+
+    def __init__(self, goal: Sequence[float], dims: Sequence[int] = (0, 1), weight: float = 0.5):
+        super().__init__()
+        self.dims = [int(d) for d in dims]
+        self.goal = _vector("goal", goal, len(self.dims))
+        if not float(weight) > 0:
+            raise ValueError(f"weight must be > 0, got {weight}")
+        self.weight = float(weight)
+        self.register_buffer("_g", torch.tensor(self.goal, dtype=torch.float64), persistent=False)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.weight * ((x[:, self.dims] - self._g.to(x.dtype)) ** 2).sum(dim=1)

@@ -1,0 +1,325 @@
+"""SafetyLayer: the assembled QP against quadprog, infeasibility, persistence, use inside other models."""
+
+import numpy as np
+import pytest
+import quadprog
+import torch
+
+from hdsc_torch import BarrierTower, InfeasibleQPError, LyapunovTower, SafetyLayer, load_safety_layer
+from hdsc_torch.functions import Ball, QuadraticLyapunov
+from hdsc_torch.layer import FILE_FORMAT
+from hdsc_torch.systems import Unicycle
+
+D = torch.float64
+U_LO, U_HI = [-10.0, -3.0], [10.0, 3.0]
+
+
+def car_layer(**kwargs):
+    car = Unicycle(sigma=0.1)
+    barriers = [
+        BarrierTower(car, Ball([3.0, 2.5], 0.6), 2, gamma=[1.0, 1.0], alpha=[2.0, 2.0]),
+        BarrierTower(car, Ball([1.0, 1.0], 0.4), 2, gamma=[0.5, 0.5], alpha=[3.0, 3.0]),
+    ]
+    lyap = LyapunovTower(car, QuadraticLyapunov([4.0, 4.0]), 2, upsilon=[1.0], beta=[1.0], d=1.0)
+    options = dict(Q=[1000.0, 10.0], p=1000.0, u_lo=U_LO, u_hi=U_HI)
+    options.update(kwargs)
+    return SafetyLayer(car, barriers, lyap, **options)
+
+
+def states(n):
+    """Admissible car states away from both obstacles, moving at 0.5 … 1.5 m/s."""
+    x = torch.stack(
+        [torch.rand(n) * 0.6, torch.rand(n) * 0.6 + 1.6, torch.rand(n) - 0.5, 0.5 + torch.rand(n)], 1
+    )
+    return x.to(D)
+
+
+def near_obstacle_states(n, layer, seed=0):
+    """Admissible states 0.7 … 1.4 m from the obstacle at (3, 2.5), heading roughly at it: rows are tight."""
+    g = torch.Generator().manual_seed(seed)
+    ang = torch.rand(n, generator=g, dtype=D) * 2 * torch.pi
+    dist = 0.7 + 0.7 * torch.rand(n, generator=g, dtype=D)
+    px, py = 3.0 + dist * torch.cos(ang), 2.5 + dist * torch.sin(ang)
+    heading = torch.atan2(3.0 - px, 2.5 - py) + (torch.rand(n, generator=g, dtype=D) - 0.5)  # θ from +y
+    x = torch.stack([px, py, heading, 0.3 + 0.9 * torch.rand(n, generator=g, dtype=D)], dim=1)
+    ok = torch.ones(n, dtype=torch.bool)
+    for tower in [*layer.barriers, *([layer.lyapunov] if layer.lyapunov is not None else [])]:
+        ok &= (tower.evaluate(x, validate=False).levels > 0).all(1)
+    return x[ok]
+
+
+def quadprog_reference(res, u_ref, Q, p):
+    """Solve the same safety QP with quadprog from the layer's own rows (z = (u, δ))."""
+    out = []
+    for i in range(u_ref.shape[0]):
+        H = np.diag([*np.diag(Q), p]).astype(float)
+        lin = np.concatenate([Q @ u_ref[i].numpy(), [0.0]])  # quadprog maximises linᵀz − ½zᵀHz
+        C, bvec = [], []
+        for k in range(res.a.shape[1]):
+            C.append([*res.b[i, k].tolist(), 0.0])
+            bvec.append(-float(res.a[i, k]))
+        C.append([*res.e[i].tolist(), 1.0])
+        bvec.append(-float(res.c[i]))
+        for j in range(2):
+            row = np.zeros(3)
+            row[j] = 1.0
+            C.append(row.tolist())
+            bvec.append(U_LO[j])
+            C.append((-row).tolist())
+            bvec.append(-U_HI[j])
+        z = quadprog.solve_qp(H, lin, np.array(C).T, np.array(bvec))[0]
+        out.append(z)
+    return np.array(out)
+
+
+def test_layer_matches_quadprog_on_its_rows():
+    layer = car_layer()
+    x = states(64)
+    u_ref = torch.randn(64, 2, dtype=D) * torch.tensor([2.0, 4.0], dtype=D)
+    res = layer.solve(x, u_ref)
+    assert bool(res.feasible.all())
+    ref = quadprog_reference(res, u_ref, np.diag([1000.0, 10.0]), 1000.0)
+    np.testing.assert_allclose(res.u.detach().numpy(), ref[:, :2], atol=1e-8, rtol=1e-8)
+    np.testing.assert_allclose(res.delta.detach().numpy(), ref[:, 2], atol=1e-8)
+    assert float(res.barrier_violation.max()) < 1e-9
+    # a mixture: some samples have an active bound, some not
+    at_bound = ((res.u - torch.tensor(U_HI, dtype=D)).abs() < 1e-9) | (
+        (res.u - torch.tensor(U_LO, dtype=D)).abs() < 1e-9
+    )
+    assert 0 < int(at_bound.any(1).sum()) < 64
+
+
+def test_all_rows_inactive_returns_the_reference():
+    car = Unicycle(sigma=0.1)
+    far = BarrierTower(car, Ball([30.0, 30.0], 0.5), 2)
+    layer = SafetyLayer(car, [far], None, Q=[1.0, 1.0], u_lo=[-1.0, -1.0], u_hi=[1.0, 1.0])
+    x = torch.tensor([[0.0, 0.0, 0.0, 1.0], [1.0, -1.0, 2.0, 0.5]], dtype=D)
+    u_ref = torch.tensor([[0.3, -0.2], [-0.9, 0.9]], dtype=D)
+    res = layer.solve(x, u_ref)
+    torch.testing.assert_close(res.u, u_ref, atol=1e-12, rtol=0)
+    assert float((res.a + torch.einsum("bkm,bm->bk", res.b, res.u)).min()) > 0.1  # slack indeed
+
+
+def test_u_ref_outside_the_box_is_projected_when_rows_are_slack():
+    car = Unicycle(sigma=0.1)
+    far = BarrierTower(car, Ball([30.0, 30.0], 0.5), 2)  # far away: its row is slack for small u
+    layer = SafetyLayer(car, [far], None, Q=[1.0, 1.0], u_lo=[-1.0, -1.0], u_hi=[1.0, 1.0])
+    x = torch.tensor([[0.0, 0.0, 0.0, 1.0]], dtype=D)
+    res = layer.solve(x, torch.tensor([[5.0, -7.0]], dtype=D))
+    torch.testing.assert_close(res.u, torch.tensor([[1.0, -1.0]], dtype=D), atol=1e-12, rtol=0)
+    assert bool(res.feasible.all())
+
+
+def test_all_rows_inactive_returns_the_reference():
+    car = Unicycle(sigma=0.1)
+    far = BarrierTower(car, Ball([30.0, 30.0], 0.5), 2)
+    layer = SafetyLayer(car, [far], None, Q=[1.0, 1.0], u_lo=[-1.0, -1.0], u_hi=[1.0, 1.0])
+    x = torch.tensor([[0.0, 0.0, 0.0, 1.0], [1.0, -1.0, 2.0, 0.5]], dtype=D)
+    u_ref = torch.tensor([[0.3, -0.2], [-0.9, 0.9]], dtype=D)
+    res = layer.solve(x, u_ref)
+    torch.testing.assert_close(res.u, u_ref, atol=1e-12, rtol=0)
+    assert float((res.a + torch.einsum("bkm,bm->bk", res.b, res.u)).min()) > 0.1  # slack indeed
+
+
+def test_u_ref_outside_the_box_is_projected_when_rows_are_slack():
+    car = Unicycle(sigma=0.1)
+    far = BarrierTower(car, Ball([30.0, 30.0], 0.5), 2)  # far away: its row is slack for small u
+    layer = SafetyLayer(car, [far], None, Q=[1.0, 1.0], u_lo=[-1.0, -1.0], u_hi=[1.0, 1.0])
+    x = torch.tensor([[0.0, 0.0, 0.0, 1.0]], dtype=D)
+    res = layer.solve(x, torch.tensor([[5.0, -7.0]], dtype=D))
+    torch.testing.assert_close(res.u, torch.tensor([[1.0, -1.0]], dtype=D), atol=1e-12, rtol=0)
+    assert bool(res.feasible.all())
+
+
+def test_active_box_and_active_barrier_at_once():
+    car = Unicycle(sigma=0.1)
+    tower = BarrierTower(car, Ball([3.0, 2.5], 0.6), 2, gamma=[1.0, 1.0], alpha=[2.0, 2.0])
+    layer = SafetyLayer(car, [tower], None, Q=[1.0, 1.0], u_lo=[-10.0, -3.0], u_hi=[10.0, 3.0])
+    x = torch.tensor([[2.0, 1.2, 0.6, 1.0]], dtype=D)
+    a, b = tower.constraint(x)
+    # a reference that breaks the barrier row and pushes u_v past its bound
+    u_ref = torch.tensor([[0.0, 5.0]], dtype=D)
+    assert float(a + (b * u_ref).sum()) < 0
+    res = layer.solve(x, u_ref)
+    ref = quadprog.solve_qp(
+        np.eye(2),
+        u_ref[0].numpy(),
+        np.array([b[0].detach().numpy(), [1, 0], [-1, 0], [0, 1], [0, -1]]).T,
+        np.array([-float(a), -10, -10, -3, -3]),
+    )[0]
+    np.testing.assert_allclose(res.u[0].detach().numpy(), ref, atol=1e-9)
+    row = float(a + (b * res.u).sum())
+    assert abs(row) < 1e-8 * max(1.0, abs(float(a)))  # the barrier row is active …
+    assert abs(float(res.u[0, 1]) - 3.0) < 1e-9  # … and so is the bound u_v ≤ 3
+
+
+def single_barrier_layer(**kwargs):
+    car = Unicycle(sigma=0.1)
+    tower = BarrierTower(car, Ball([3.0, 2.5], 0.6), 2, gamma=[1.0, 1.0], alpha=[2.0, 2.0])
+    options = dict(Q=[1.0, 1.0], u_lo=U_LO, u_hi=U_HI)
+    options.update(kwargs)
+    return SafetyLayer(car, [tower], None, **options)
+
+
+def test_active_box_and_active_barrier_at_once():
+    layer = single_barrier_layer()
+    x = near_obstacle_states(400, layer)
+    u_ref = torch.tensor([0.0, 6.0], dtype=D) + torch.randn(x.shape[0], 2, dtype=D) * torch.tensor(
+        [8.0, 2.0], dtype=D
+    )
+    res = layer.solve(x, u_ref)
+    assert float(res.feasible.double().mean()) > 0.5
+    row = res.a[:, 0] + (res.b[:, 0] * res.u).sum(1)
+    barrier_active = row.abs() < 1e-9 * res.a[:, 0].abs().clamp_min(1)
+    box_active = ((res.u - torch.tensor(U_HI, dtype=D)).abs() < 1e-9).any(1) | (
+        (res.u - torch.tensor(U_LO, dtype=D)).abs() < 1e-9
+    ).any(1)
+    both = torch.nonzero(barrier_active & box_active & res.feasible).flatten()
+    assert both.numel() >= 5, "the sample must contain cases with a box bound and the barrier active at once"
+    for i in both.tolist():
+        C = np.array([res.b[i, 0].detach().numpy(), [1, 0], [-1, 0], [0, 1], [0, -1]]).T
+        bvec = np.array([-float(res.a[i, 0]), U_LO[0], -U_HI[0], U_LO[1], -U_HI[1]])
+        ref = quadprog.solve_qp(np.eye(2), u_ref[i].numpy(), C, bvec)[0]
+        np.testing.assert_allclose(res.u[i].detach().numpy(), ref, atol=1e-8)
+
+
+def test_infeasible_samples_are_flagged_never_nan_elastic_reports_violation():
+    tight = dict(u_lo=[-0.05, -0.05], u_hi=[0.05, 0.05])  # too little authority to turn or brake in time
+    layer = single_barrier_layer(**tight)
+    x = near_obstacle_states(400, layer)
+    res = layer.solve(x)
+    bad = ~res.feasible
+    assert 0 < int(bad.sum()) < x.shape[0]
+    assert bool(torch.isfinite(res.u).all()) and bool(torch.isfinite(res.delta).all())
+    assert float(res.barrier_violation[bad].min()) > 0 and float(res.barrier_violation[~bad].max()) < 1e-9
+    assert bool(((res.u >= -0.05 - 1e-12) & (res.u <= 0.05 + 1e-12)).all())  # the box always holds
+    # the elastic solution breaks the row by the least amount the box allows: compare with a scan
+    i = int(torch.nonzero(bad)[0])
+    grid = torch.linspace(-0.05, 0.05, 201, dtype=D)
+    uu = torch.cartesian_prod(grid, grid)
+    best = float((res.a[i, 0] + uu @ res.b[i, 0]).max())
+    assert best < 0 and abs(float(res.barrier_violation[i, 0]) + best) < 1e-3 * abs(best) + 1e-9
+    with pytest.raises(InfeasibleQPError, match=r"infeasible for \d+ of \d+ samples \(indices \["):
+        single_barrier_layer(mode="strict", **tight).solve(x)
+
+
+def test_row_without_control_authority():
+    """h = 1 − θ² has r = 1 through u_θ, whose column of G is v: at v = 0 the row has b = 0 exactly."""
+    car = Unicycle(sigma=0.1)
+    tower = BarrierTower(car, lambda x: 1 - x[:, 2] ** 2, 1, gamma=[0.5], alpha=[1.0])
+    layer = SafetyLayer(car, [tower], None, Q=[1.0, 1.0], u_lo=[-1.0, -1.0], u_hi=[1.0, 1.0])
+    x = torch.tensor([[0.0, 0.0, 0.5, 0.0], [0.0, 0.0, 0.5, 1.0]], dtype=D)
+    u_ref = torch.tensor([[0.8, 0.2], [0.8, 0.2]], dtype=D)
+    res = layer.solve(x, u_ref)
+    assert float(res.b[0].abs().max()) == 0.0 and float(res.a[0, 0]) > 0
+    assert bool(res.feasible.all())
+    torch.testing.assert_close(res.u[0], u_ref[0], atol=1e-12, rtol=0)  # no authority, no constraint
+    assert float(res.b[1].abs().max()) > 0
+
+
+def test_gradients_flow_to_x_u_ref_and_every_parameter():
+    car = Unicycle(sigma=0.1)
+    barrier = BarrierTower(car, Ball([3.0, 2.5], 0.6), 2, gamma=[1.0, 1.0], alpha=[2.0, 2.0])
+    lyap = LyapunovTower(car, QuadraticLyapunov([4.0, 4.0]), 2, upsilon=[1.0], beta=[1.0], d=1.0)
+    layer = SafetyLayer(car, [barrier], lyap, Q=[1000.0, 10.0], p=1000.0, u_lo=U_LO, u_hi=U_HI)
+    x = near_obstacle_states(64, layer)[:16].requires_grad_(True)
+    u_ref = (torch.randn(x.shape[0], 2, dtype=D) * 3).requires_grad_(True)
+    u = layer(x, u_ref)
+    u.square().sum().backward()
+    assert x.grad is not None and float(x.grad.abs().sum()) > 0
+    assert u_ref.grad is not None and float(u_ref.grad.abs().sum()) > 0
+    for name, param in layer.named_parameters():
+        assert param.grad is not None and bool(torch.isfinite(param.grad).all()), name
+        assert float(param.grad.abs().sum()) > 0, name
+
+
+def test_gradcheck_through_the_layer_with_an_active_barrier():
+    layer = single_barrier_layer()
+    x = near_obstacle_states(50, layer)
+    a, b = layer.barriers[0].constraint(x)
+    u_ref = -(a[:, None] + 1.0) * b / (b**2).sum(1, keepdim=True)  # breaks the row by 1: it is active
+    inside = (u_ref.abs() < torch.tensor([8.0, 2.0], dtype=D)).all(1)
+    i = int(torch.nonzero(inside)[0])
+    xi, ui = x[i : i + 1].clone().requires_grad_(True), u_ref[i : i + 1].detach().clone().requires_grad_(True)
+    res = layer.solve(xi, ui)
+    assert abs(float(res.a[0, 0] + (res.b[0, 0] * res.u[0]).sum())) < 1e-9 * max(1.0, abs(float(res.a[0, 0])))
+    assert torch.autograd.gradcheck(lambda x, u: layer(x, u), (xi, ui), eps=1e-6, atol=1e-6, rtol=1e-5)
+
+
+# -- persistence ---------------------------------------------------------------------------------------
+
+
+def test_save_load_round_trip_is_bit_identical(tmp_path):
+    layer = car_layer()
+    with torch.no_grad():
+        layer.barriers[0].log_weights.add_(0.123)
+        layer.lyapunov.d.add_(0.5)
+    x, u_ref = states(16), torch.randn(16, 2, dtype=D)
+    layer.save(tmp_path / "layer.pt")
+    loaded = load_safety_layer(tmp_path / "layer.pt")
+    assert torch.equal(loaded(x, u_ref), layer(x, u_ref))
+    assert loaded.config() == layer.config()
+    assert not list(tmp_path.glob(".*tmp"))  # no temporary file left behind
+
+
+def test_truncated_corrupted_and_wrong_version_files(tmp_path):
+    layer = car_layer()
+    good = tmp_path / "layer.pt"
+    layer.save(good)
+    data = good.read_bytes()
+    (tmp_path / "truncated.pt").write_bytes(data[: len(data) // 2])
+    with pytest.raises(ValueError, match="truncated.pt is not a readable hdsc_torch safety-layer file"):
+        load_safety_layer(tmp_path / "truncated.pt")
+    corrupted = bytearray(data)
+    corrupted[100:160] = b"\x00" * 60
+    (tmp_path / "corrupted.pt").write_bytes(bytes(corrupted))
+    with pytest.raises(ValueError, match="corrupted.pt"):
+        load_safety_layer(tmp_path / "corrupted.pt")
+    payload = torch.load(good, weights_only=True)
+    torch.save({**payload, "version": 99}, tmp_path / "future.pt")
+    with pytest.raises(ValueError, match="version 99; this hdsc_torch reads version 1"):
+        load_safety_layer(tmp_path / "future.pt")
+    torch.save({"format": "something else"}, tmp_path / "other.pt")
+    with pytest.raises(ValueError, match="is not an hdsc_torch safety-layer file"):
+        load_safety_layer(tmp_path / "other.pt")
+    torch.save({**payload, "state_dict": {}}, tmp_path / "nostate.pt")
+    with pytest.raises(ValueError, match="malformed safety-layer file"):
+        load_safety_layer(tmp_path / "nostate.pt")
+    with pytest.raises(FileNotFoundError):
+        load_safety_layer(tmp_path / "missing.pt")
+    assert payload["format"] == FILE_FORMAT
+
+
+def test_saving_a_lambda_barrier_is_a_clear_error(tmp_path):
+    car = Unicycle()
+    layer = SafetyLayer(car, [BarrierTower(car, lambda x: x[:, 0] + 10, 2)])
+    with pytest.raises(ValueError, match="h is a function, which cannot be saved as data"):
+        layer.save(tmp_path / "x.pt")
+    assert not (tmp_path / "x.pt").exists()
+
+
+def test_loaded_layer_inside_another_model_trains_one_step(tmp_path):
+    car_layer().save(tmp_path / "layer.pt")
+
+    class SafePolicy(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.policy = torch.nn.Sequential(torch.nn.Linear(4, 16), torch.nn.Tanh(), torch.nn.Linear(16, 2))
+            self.safety = load_safety_layer(tmp_path / "layer.pt")
+
+        def forward(self, x):
+            return self.safety(x, u_ref=self.policy(x.float()))
+
+    model = SafePolicy()
+    opt = torch.optim.SGD(model.parameters(), lr=1e-2)
+    x = states(32)
+    before = [p.detach().clone() for p in model.policy.parameters()]
+    u = model(x)
+    assert u.dtype == torch.float32  # the dtype of the upstream network
+    loss = ((u - torch.tensor([0.0, 2.0])) ** 2).mean()
+    loss.backward()
+    grads = [p.grad for p in model.policy.parameters()]
+    assert all(g is not None and float(g.abs().sum()) > 0 for g in grads)
+    assert model.safety.barriers[0].log_weights.grad is not None
+    opt.step()
+    assert any(not torch.equal(b, p) for b, p in zip(before, model.policy.parameters(), strict=True))

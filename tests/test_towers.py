@@ -1,0 +1,304 @@
+"""Barrier and Lyapunov towers (reference engine) against independent derivations."""
+
+import math
+
+import numpy as np
+import sympy as sp
+import torch
+from _sympy_towers import barrier_rows, lambdify, lyapunov_rows
+from systems_for_tests import NoisySingleIntegrator2, OffSpanNoise3
+from torch.func import functional_call
+
+from hdsc_torch import BarrierTower, LyapunovTower
+from hdsc_torch.classk import Cubic, Linear
+from hdsc_torch.systems import ChainOfIntegrators, ElasticTwoLink, Unicycle
+
+D = torch.float64
+
+
+def car_h(x):
+    return (x[:, 0] - 3.0) ** 2 + (x[:, 1] - 2.5) ** 2 - 0.6**2
+
+
+def car_V(x):
+    return 0.5 * ((x[:, 0] - 4.0) ** 2 + (x[:, 1] - 4.0) ** 2)
+
+
+def pendulum_h(x):
+    return math.pi**2 - x[:, 0] ** 2
+
+
+def assert_rows_close(ours, theirs, rtol=1e-9):
+    """Entrywise relative agreement; entries that vanish in the reference are judged on the row's scale."""
+    ours = np.asarray(ours, dtype=float)
+    theirs = np.asarray(theirs, dtype=float)
+    scale = np.max(np.abs(theirs))
+    np.testing.assert_allclose(ours, theirs, rtol=rtol, atol=rtol * scale * 1e-3)
+
+
+# -- sympy models of the systems, written independently of hdsc_torch --------------------------------
+
+
+def sympy_car(sigma):
+    xs = sp.symbols("x0:4")
+    _, _, th, v = xs
+    f = sp.Matrix([v * sp.sin(th), v * sp.cos(th), 0, 0])
+    G = sp.Matrix([[0, 0], [0, 0], [v, 0], [0, 1]])
+    return xs, f, G, sigma * G
+
+
+def sympy_pendulum(J1, J2, Jm, k, xi, sigma):
+    xs = sp.symbols("x0:8")
+    t1, t2, t1m, t2m, d1, d2, d1m, d2m = xs
+    f = sp.Matrix(
+        [
+            d1,
+            d2,
+            d1m,
+            d2m,
+            (-k * (t1 - t1m) - xi * d1) / J1,
+            (-k * (t2 - t2m) - xi * d2) / J2,
+            *[k * (t1 - t1m) / Jm, k * (t2 - t2m) / Jm],
+        ]
+    )
+    G = sp.zeros(8, 2)
+    G[6, 0] = 1 / Jm
+    G[7, 1] = 1 / Jm
+    return xs, f, G, sigma * G
+
+
+def sympy_offspan():
+    xs = sp.symbols("x0:3")
+    x0, x1, x2 = xs
+    f = sp.Matrix([x1, x2 + sp.Rational(1, 5) * sp.sin(x0), -x1])
+    G = sp.Matrix([0, 0, 1])
+    S = sp.Matrix(
+        [[sp.Rational(1, 10) * sp.cos(x1), 0], [x0 / 20, sp.Rational(1, 10)], [0, sp.Rational(1, 5)]]
+    )
+    return xs, f, G, S
+
+
+def evaluate_sympy(xs, levels, a, b, states):
+    fn = lambdify(xs, [*levels, a, *list(b)])
+    out = np.array([fn(list(s)) for s in states.tolist()], dtype=float)
+    L = len(levels)
+    return out[:, :L], out[:, L], out[:, L + 1 :]
+
+
+def car_states(n):
+    x = torch.stack(
+        [torch.rand(n) * 2, torch.rand(n) * 2, torch.rand(n) * 2 - 1, 0.3 + torch.rand(n)], dim=1
+    ).to(D)
+    return x
+
+
+# -- relative degree 1: Clark's stochastic reciprocal CBF, by hand --------------------------------------
+
+
+def test_relative_degree_one_is_clarks_condition():
+    """ψ_1 = k h − 𝓛_u(γ/h) with 𝓛_u(γ/h) = −γ 𝓛_u h/h² + γ‖∇hᵀΣ‖²/h³, h = 1 − ‖x‖², ∇h = −2x, ∇²h = −2I."""
+    system = NoisySingleIntegrator2()
+    gamma, k = 0.7, 1.9
+    tower = BarrierTower(system, lambda x: 1 - (x**2).sum(1), 1, gamma=[gamma], alpha=[k])
+    x = 0.5 * (torch.rand(16, 2, dtype=D) - 0.5)
+    a, b = tower.constraint(x)
+
+    h = 1 - (x**2).sum(1)
+    f = torch.stack([-x[:, 1], torch.sin(x[:, 0])], dim=1)
+    S = system.sigma(x)
+    L0h = (-2 * x * f).sum(1) - (S**2).sum((1, 2))  # ∇h·f + ½ tr(−2I ΣΣᵀ)
+    grad_h_sigma = torch.einsum("bn,bnw->bw", -2 * x, S)
+    a_hand = k * h + gamma * L0h / h**2 - gamma * (grad_h_sigma**2).sum(1) / h**3
+    b_hand = gamma * (-2 * x) / h[:, None] ** 2  # γ ∇hᵀG / h², G = I
+    torch.testing.assert_close(a, a_hand, rtol=1e-12, atol=0)
+    torch.testing.assert_close(b, b_hand, rtol=1e-12, atol=0)
+    torch.testing.assert_close(tower.levels(x)[:, 0], h, rtol=0, atol=0)
+
+
+# -- top rows against sympy -----------------------------------------------------------------------------
+
+
+def test_car_barrier_r2_matches_sympy():
+    car = Unicycle(sigma=0.2)
+    gammas, ks = [0.8, 1.3], [2.0, 0.7]
+    tower = BarrierTower(car, car_h, 2, gamma=gammas, alpha=ks)
+    x = car_states(12)
+    levels = tower.levels(x)
+    a, b = tower.constraint(x)
+
+    xs, f, G, S = sympy_car(0.2)
+    h = (xs[0] - 3) ** 2 + (xs[1] - sp.Rational(5, 2)) ** 2 - sp.Rational(36, 100)
+    lv, sa, sb = barrier_rows(h, xs, f, G, S, gammas, [lambda s, k=k: k * s for k in ks])
+    ref_levels, ref_a, ref_b = evaluate_sympy(xs, lv, sa, sb, x)
+    assert_rows_close(levels.detach(), ref_levels)
+    assert_rows_close(a.detach(), ref_a)
+    assert_rows_close(b.detach(), ref_b)
+    assert np.abs(ref_b).max() > 1e-6  # the row has control authority: the comparison is not vacuous
+
+
+def test_car_lyapunov_r2_matches_sympy_with_cubic_beta_and_decay():
+    car = Unicycle(sigma=0.1)
+    tower = LyapunovTower(car, car_V, 2, upsilon=[0.6], beta=[Cubic(1.5, 0.2)], d=8.0, decay=0.3)
+    x = car_states(10)
+    levels = tower.levels(x)
+    c, e = tower.constraint(x)
+
+    xs, f, G, S = sympy_car(0.1)
+    V = ((xs[0] - 4) ** 2 + (xs[1] - 4) ** 2) / 2
+    lv, sc, se = lyapunov_rows(
+        V, xs, f, G, S, 8, [0.6], [lambda s: 1.5 * s + 0.2 * s**3], decay=sp.Rational(3, 10)
+    )
+    ref_levels, ref_c, ref_e = evaluate_sympy(xs, lv, sc, se, x)
+    assert_rows_close(levels.detach(), ref_levels)
+    assert_rows_close(c.detach(), ref_c)
+    assert_rows_close(e.detach(), ref_e)
+
+
+def test_lyapunov_r1_is_margin_minus_generator():
+    car = Unicycle(sigma=0.1)
+    tower = LyapunovTower(car, lambda x: 0.5 * x[:, 3] ** 2, 1, d=0.5)
+    x = car_states(6)
+    c, e = tower.constraint(x)
+    v = x[:, 3]
+    # V = v²/2: 𝓛_u V = v u_v + ½ σ² (the Σ row of v is [0, σ])
+    torch.testing.assert_close(c, 0.5 - 0.5 * 0.1**2 * torch.ones_like(v), rtol=1e-13, atol=0)
+    torch.testing.assert_close(e, torch.stack([torch.zeros_like(v), -v], dim=1), rtol=1e-13, atol=0)
+    assert tower.levels(x).shape == (6, 0)
+
+
+def test_pendulum_barrier_r4_matches_sympy():
+    params = dict(J1=1.2, J2=0.6, Jm=0.1, k=100.0, xi=1.0, sigma=0.05)
+    system = ElasticTwoLink(**params)
+    gammas, ks = [1.0, 0.9, 1.1, 0.8], [3.0, 2.0, 1.5, 1.0]
+    tower = BarrierTower(system, pendulum_h, 4, gamma=gammas, alpha=ks)
+    x = torch.zeros(3, 8, dtype=D)
+    x[:, 0] = torch.tensor([-1.5, -0.4, 0.9])
+    x[:, 2] = x[:, 0] + torch.tensor([0.001, -0.002, 0.0005])
+    x[:, 4:] = 0.01 * torch.randn(3, 4, dtype=D)
+    levels = tower.levels(x)
+    a, b = tower.constraint(x)
+
+    xs, f, G, S = sympy_pendulum(**params)
+    lv, sa, sb = barrier_rows(sp.pi**2 - xs[0] ** 2, xs, f, G, S, gammas, [lambda s, k=k: k * s for k in ks])
+    ref_levels, ref_a, ref_b = evaluate_sympy(xs, lv, sa, sb, x)
+    assert ref_levels.min() > 0
+    assert_rows_close(levels.detach(), ref_levels)
+    assert_rows_close(a.detach(), ref_a)
+    assert_rows_close(b.detach(), ref_b)
+    assert np.abs(ref_b[:, 0]).min() > 0
+
+
+def test_offspan_state_dependent_noise_r3_matches_sympy():
+    """Σ(x) depends on the state and its columns are not in span G: detaching Σ would break level 3."""
+    system = OffSpanNoise3()
+    gammas, alphas = [0.5, 0.7, 0.9], [2.0, Cubic(1.0, 0.3), 1.2]
+    tower = BarrierTower(system, lambda x: 1 - x[:, 0] ** 2, 3, gamma=gammas, alpha=alphas)
+    x = torch.stack([0.6 * (torch.rand(8) - 0.5), 0.2 * torch.randn(8), 0.2 * torch.randn(8)], 1).to(D)
+    levels = tower.levels(x)
+    a, b = tower.constraint(x)
+
+    xs, f, G, S = sympy_offspan()
+    lv, sa, sb = barrier_rows(
+        1 - xs[0] ** 2, xs, f, G, S, gammas, [lambda s: 2 * s, lambda s: s + 0.3 * s**3, lambda s: 1.2 * s]
+    )
+    ref_levels, ref_a, ref_b = evaluate_sympy(xs, lv, sa, sb, x)
+    assert_rows_close(levels.detach(), ref_levels)
+    assert_rows_close(a.detach(), ref_a)
+    assert_rows_close(b.detach(), ref_b)
+
+
+def test_detaching_sigma_would_be_detected():
+    """The sympy oracle is sensitive to the detach bug: a tower with Σ frozen at x gives a different row."""
+    system = OffSpanNoise3()
+    x = torch.tensor([[0.2, 0.1, -0.1]], dtype=D)
+
+    class Frozen(OffSpanNoise3):
+        def sigma(self, z):
+            return system.sigma(x).expand(z.shape[0], 3, 2)  # Σ(x) constant in z: the detached version
+
+    a_true, _ = BarrierTower(system, lambda z: 1 - z[:, 0] ** 2, 3).constraint(x)
+    a_frozen, _ = BarrierTower(Frozen(), lambda z: 1 - z[:, 0] ** 2, 3).constraint(x)
+    assert abs(float((a_true - a_frozen).detach())) > 1e-6 * abs(float(a_true.detach()))
+
+
+def test_chain_r3_matches_sympy_with_state_dependent_noise():
+    system = ChainOfIntegrators(3, sigma=0.1, rho=0.5)
+    tower = BarrierTower(system, lambda x: 1 - x[:, 0] ** 2 - 0.1 * x[:, 0] ** 4, 3, gamma=0.5, alpha=2.0)
+    x = torch.stack([0.4 * (torch.rand(6) - 0.5), 0.1 * torch.randn(6), 0.1 * torch.randn(6)], 1).to(D)
+    a, b = tower.constraint(x)
+    xs = sp.symbols("x0:3")
+    f = sp.Matrix([xs[1], xs[2], 0])
+    G = sp.Matrix([0, 0, 1])
+    S = (sp.Rational(1, 10) + xs[0] ** 2 / 2) * G
+    h = 1 - xs[0] ** 2 - xs[0] ** 4 / 10
+    lv, sa, sb = barrier_rows(h, xs, f, G, S, [0.5] * 3, [lambda s: 2 * s] * 3)
+    _, ref_a, ref_b = evaluate_sympy(xs, lv, sa, sb, x)
+    assert_rows_close(a.detach(), ref_a)
+    assert_rows_close(b.detach(), ref_b)
+
+
+# -- gradients: gradcheck with respect to every parameter and x -------------------------------------------
+
+
+def _gradcheck_tower(tower, x):
+    names = [n for n, p in tower.named_parameters()]
+    assert names, "the tower must have learnable parameters"
+    params = [p.detach().clone().requires_grad_(True) for p in tower.parameters()]
+
+    def rows(x, *params):
+        a, b = functional_call(tower, dict(zip(names, params, strict=True)), (x,))
+        return a, b
+
+    x = x.clone().requires_grad_(True)
+    assert torch.autograd.gradcheck(rows, (x, *params), eps=1e-6, atol=1e-6, rtol=1e-5)
+    return names
+
+
+def test_gradcheck_car_barrier_all_parameters_and_x():
+    tower = BarrierTower(Unicycle(sigma=0.2), car_h, 2, gamma=[0.8, 1.3], alpha=[Cubic(1.0, 0.1), 0.7])
+    names = _gradcheck_tower(tower, car_states(2))
+    assert set(names) == {"log_weights", "class_k.0.log_k", "class_k.0.log_c", "class_k.1.log_k"}
+
+
+def test_gradcheck_car_lyapunov_all_parameters_and_x():
+    tower = LyapunovTower(Unicycle(sigma=0.2), car_V, 2, upsilon=[0.5], beta=[Cubic(1.2, 0.3)], d=3.0)
+    names = _gradcheck_tower(tower, car_states(2))
+    assert set(names) == {"log_weights", "class_k.0.log_k", "class_k.0.log_c", "d"}
+
+
+def test_gradcheck_offspan_r3():
+    tower = BarrierTower(OffSpanNoise3(), lambda x: 1 - x[:, 0] ** 2, 3, gamma=[0.5, 0.7, 0.9], alpha=2.0)
+    x = torch.tensor([[0.1, 0.05, -0.1], [-0.2, 0.0, 0.1]], dtype=D)
+    _gradcheck_tower(tower, x)
+
+
+def test_gradients_reach_h_module_parameters():
+    class Obstacle(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.radius = torch.nn.Parameter(torch.tensor(0.6, dtype=D))
+
+        def forward(self, x):
+            return (x[:, 0] - 3.0) ** 2 + (x[:, 1] - 2.5) ** 2 - self.radius**2
+
+    tower = BarrierTower(Unicycle(), Obstacle(), 2)
+    assert "root_module.radius" in dict(tower.named_parameters())
+    a, _ = tower.constraint(car_states(3))
+    a.sum().backward()
+    assert tower.root_module.radius.grad is not None and tower.root_module.radius.grad != 0
+
+
+def test_float32_option_and_default_float64():
+    tower = BarrierTower(Unicycle(), car_h, 2)
+    a, _ = tower.constraint(car_states(2).float())
+    assert a.dtype == torch.float64
+    tower32 = BarrierTower(Unicycle(), car_h, 2, dtype=torch.float32)
+    assert tower32.constraint(car_states(2))[0].dtype == torch.float32
+
+
+def test_linear_alpha_from_float_equals_module():
+    x = car_states(4)
+    a1, b1 = BarrierTower(Unicycle(), car_h, 2, alpha=[2.0, 3.0]).constraint(x)
+    a2, b2 = BarrierTower(Unicycle(), car_h, 2, alpha=[Linear(2.0), Linear(3.0)]).constraint(x)
+    torch.testing.assert_close(a1, a2, rtol=0, atol=0)
+    torch.testing.assert_close(b1, b2, rtol=0, atol=0)
