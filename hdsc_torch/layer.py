@@ -14,13 +14,11 @@ another model (a policy network) the layer is a safety filter.
 layer reports it per sample (``feasible = False``, never NaN) and, by ``mode``:
 
 * ``"elastic"`` (default): those samples are solved again with every barrier row softened by its own
-  slack s_k, ``a_k + b_kᵀu + s_k ≥ 0``, penalised by ``½ ρ Σ s_k²`` (ρ = ``elastic_weight``, large);
+  slack s_k, ``(a_k + b_kᵀu)/‖(a_k, b_k)‖ + s_k ≥ 0``, penalised by ``½ ρ Σ s_k²`` with
+  ρ = ``elastic_weight`` × max diag Q (large);
   the returned ``barrier_violation`` (B, K) = max(0, −(a_k + b_kᵀu)) says by how much each row is broken
   and is what training penalises. A sample with ``feasible = False`` is never a safe control.
 * ``"strict"``: raise :class:`InfeasibleQPError` naming the sample indices.
-
-Rows are scaled to unit norm before the solve (the solution does not change; conditioning does: on the
-pendulum |b| ≈ 1e−7 next to |a| ≈ 10, DESIGN section 3).
 """
 
 from __future__ import annotations
@@ -93,7 +91,8 @@ class SafetyLayer(nn.Module):
             unbounded direction may be given as ±inf.
         backend: the QP backend, ``"exact"`` (default) or ``"qpth"`` (see :mod:`hdsc_torch.qp`).
         mode: ``"elastic"`` (default) or ``"strict"`` (see the module docstring).
-        elastic_weight: ρ, the penalty on barrier slacks in the elastic re-solve.
+        elastic_weight: the penalty on (row-normalised) barrier slacks in the elastic re-solve, relative
+            to the largest entry of Q's diagonal.
     """
 
     def __init__(
@@ -108,7 +107,7 @@ class SafetyLayer(nn.Module):
         *,
         backend: Literal["exact", "qpth"] = "exact",
         mode: Literal["elastic", "strict"] = "elastic",
-        elastic_weight: float = 1e6,
+        elastic_weight: float = 1e4,
     ):
         super().__init__()
         if not isinstance(system, ControlAffineSDE):
@@ -220,26 +219,30 @@ class SafetyLayer(nn.Module):
         H[:m, :m] = self.Q.to(dtype)
         if n_delta:
             H[m, m] = self.p
-        if n_slack:
-            H[m + n_delta :, m + n_delta :] = self.elastic_weight * torch.eye(K, dtype=dtype, device=device)
+        if n_slack:  # ρ relative to the control weight, so that breaking a row costs more than any control
+            rho = self.elastic_weight * float(torch.diagonal(self.Q).max())
+            H[m + n_delta :, m + n_delta :] = rho * torch.eye(K, dtype=dtype, device=device)
         q = torch.cat([-(u_ref @ self.Q.to(dtype)), u_ref.new_zeros(B, n - m)], dim=1)
 
-        G_rows, h_rows = [], []
-        # barrier rows: −b_kᵀu (− s_k) ≤ a_k
-        Gb = torch.cat([-b, b.new_zeros(B, K, n_delta)], dim=2)
+        # Every row is scaled to unit norm first: the solution does not change, the conditioning does
+        # (|b| ≈ 1e−7 next to |a| ≈ 10 on the pendulum). The scale is detached, which is exact: the solution
+        # is the same for any positive scaling of a row.
+        def unit(G_row: torch.Tensor, h_row: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+            norm = torch.linalg.vector_norm(torch.cat([G_row, h_row[..., None]], dim=-1), dim=-1)
+            norm = norm.detach().clamp_min(1e-300)
+            return G_row / norm[..., None], h_row / norm
+
+        # barrier rows: −b_kᵀu (− s_k) ≤ a_k, the slack s_k in units of the normalised row
+        Gb, hb = unit(torch.cat([-b, b.new_zeros(B, K, n_delta)], dim=2), a)
         if n_slack:
             Gb = torch.cat([Gb, -torch.eye(K, dtype=dtype, device=device).expand(B, K, K)], dim=2)
-        G_rows.append(Gb)
-        h_rows.append(a)
+        G_rows, h_rows = [Gb], [hb]
         if c is not None:  # Lyapunov row: −eᵀu − δ ≤ c
-            Gl = torch.cat([-e, -torch.ones_like(c)[:, None], e.new_zeros(B, n_slack)], dim=1)
-            G_rows.append(Gl[:, None, :])
-            h_rows.append(c[:, None])
+            Gl, hl = unit(torch.cat([-e, -torch.ones_like(c)[:, None]], dim=1), c)
+            G_rows.append(torch.cat([Gl, e.new_zeros(B, n_slack)], dim=1)[:, None, :])
+            h_rows.append(hl[:, None])
         G = torch.cat(G_rows, dim=1)
         h = torch.cat(h_rows, dim=1)
-        # scale every row to unit norm: the solution is unchanged, the conditioning is not (detached is exact)
-        scale = torch.linalg.vector_norm(torch.cat([G, h[:, :, None]], dim=2), dim=2).detach().clamp_min(1e-300)
-        G, h = G / scale[:, :, None], h / scale
         box_G, box_h = self._box_rows(B, n, dtype, device)
         G = torch.cat([G, box_G], dim=1)
         h = torch.cat([h, box_h], dim=1)

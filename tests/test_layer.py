@@ -57,9 +57,9 @@ def quadprog_reference(res, u_ref, Q, p):
         C, bvec = [], []
         for k in range(res.a.shape[1]):
             C.append([*res.b[i, k].tolist(), 0.0])
-            bvec.append(-float(res.a[i, k]))
+            bvec.append(-float(res.a[i, k].detach()))
         C.append([*res.e[i].tolist(), 1.0])
-        bvec.append(-float(res.c[i]))
+        bvec.append(-float(res.c[i].detach()))
         for j in range(2):
             row = np.zeros(3)
             row[j] = 1.0

@@ -1,0 +1,91 @@
+"""Rollouts, the Brownian-bridge crossing correction, Clopper–Pearson intervals and the CLI."""
+
+import json
+import math
+
+import pytest
+import torch
+from scipy.stats import beta
+
+from hdsc_torch import load_safety_layer
+from hdsc_torch.evaluation import clopper_pearson
+from hdsc_torch.sim import simulate
+from hdsc_torch.systems import ChainOfIntegrators
+
+D = torch.float64
+
+
+def zero_control(x):
+    return torch.zeros(x.shape[0], 1, dtype=x.dtype)
+
+
+@pytest.mark.parametrize("dt", [0.1, 0.01])
+def test_euler_maruyama_noise_scales_with_sqrt_dt(dt):
+    """dx = σ dW: Var x_T = σ² T whatever the step (a dt^1.5 scaling would shrink it with dt)."""
+    system = ChainOfIntegrators(1, sigma=0.7)
+    N, T = 20_000, 1.0
+    roll = simulate(system, zero_control, torch.zeros(N, 1, dtype=D), T, dt, generator=torch.Generator().manual_seed(3))
+    var = float(roll.x[-1, :, 0].var())
+    # the sample variance of N normals has relative standard deviation √(2/(N−1)) ≈ 1 %
+    assert abs(var - 0.49 * T) < 4 * 0.49 * math.sqrt(2 / (N - 1))
+    assert roll.x.shape == (round(T / dt) + 1, N, 1) and roll.u.shape == (round(T / dt), N, 1)
+
+
+def test_brownian_bridge_corrects_missed_crossings():
+    """Brownian motion from x0 = 0.5 hits 0 before T = 1 with probability 2Φ(−x0/(σ√T)) (reflection).
+
+    With 20 coarse steps the discrete check misses many crossings; the bridge-corrected estimate does not.
+    """
+    sigma, x0, T, N = 1.0, 0.5, 1.0, 20_000
+    exact = math.erfc(x0 / (sigma * math.sqrt(T) * math.sqrt(2)))  # 2Φ(−a) = erfc(a/√2)
+    system = ChainOfIntegrators(1, sigma=sigma)
+    roll = simulate(
+        system, zero_control, torch.full((N, 1), x0, dtype=D), T, 0.05, [lambda x: x[:, 0]],
+        torch.Generator().manual_seed(5),
+    )
+    discrete = float(roll.violated.double().mean())
+    corrected = roll.bridge_probability
+    est, se = float(corrected.mean()), float(corrected.std() / math.sqrt(N))
+    assert abs(est - exact) < 4 * se, (est, exact, se)
+    lo, hi = clopper_pearson(int(roll.violated.sum()), N)
+    assert hi < exact  # the uncorrected rate is biased low, beyond its own confidence interval
+    assert discrete < est
+    # violated trajectories are frozen at their first non-positive h
+    i = int(torch.nonzero(roll.violated)[0])
+    k = int(torch.nonzero(roll.h[:, i, 0] <= 0)[0])
+    assert bool((roll.x[k:, i] == roll.x[k, i]).all())
+
+
+@pytest.mark.parametrize(("k", "n"), [(0, 20), (3, 100), (50, 1000), (999, 1000), (1000, 1000), (1, 1)])
+def test_clopper_pearson_matches_beta_quantiles(k, n):
+    lo, hi = clopper_pearson(k, n)
+    ref_lo = 0.0 if k == 0 else beta.ppf(0.025, k, n - k + 1)
+    ref_hi = 1.0 if k == n else beta.ppf(0.975, k + 1, n - k)
+    assert abs(lo - ref_lo) < 1e-9 and abs(hi - ref_hi) < 1e-9
+
+
+def test_clopper_pearson_rejects_bad_counts():
+    with pytest.raises(ValueError, match="0 <= k <= n"):
+        clopper_pearson(5, 3)
+    with pytest.raises(ValueError, match="confidence must be in"):
+        clopper_pearson(1, 3, confidence=1.5)
+
+
+def test_simulate_validates_inputs():
+    system = ChainOfIntegrators(2)
+    with pytest.raises(ValueError, match=r"x0 must have shape \(B, 2\)"):
+        simulate(system, zero_control, torch.zeros(3, 1, dtype=D), 1.0, 0.1)
+    with pytest.raises(ValueError, match="T and dt must be > 0"):
+        simulate(system, zero_control, torch.zeros(3, 2, dtype=D), 1.0, 0.0)
+
+
+def test_train_cli_runs_the_default_config(tmp_path):
+    import train
+
+    metrics = train.main(["--trajectories", "4", "--T", "0.3", "--output", str(tmp_path)])
+    assert metrics["trajectories"] == 4 and metrics["steps"] == 30
+    saved = json.loads((tmp_path / "metrics.json").read_text())
+    assert saved["violation_rate_ci95"] == metrics["violation_rate_ci95"]
+    layer = load_safety_layer(tmp_path / "safety_layer.pt")
+    assert layer.system.config()["class"] == "Unicycle"
+    assert any((tmp_path / "tensorboard").iterdir())
