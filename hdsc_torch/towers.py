@@ -38,8 +38,10 @@ from hdsc_torch.classk import ClassK, as_class_k
 from hdsc_torch.engines import TowerEvaluation, make_engine
 from hdsc_torch.systems.base import ControlAffineSDE
 
-#: ∇ψ_i·G counts as zero where ‖∇ψ_i·G‖ ≤ this × ‖∇ψ_i‖ ‖G‖ (plus an absolute floor).
-RELATIVE_DEGREE_TOL = 1e-9
+#: ∇ψ_i·G counts as zero where ‖∇ψ_i·G‖ ≤ this × ‖∇ψ_i‖ ‖G‖ (plus an absolute floor). Structural zeros
+#: come out exactly 0 (or at rounding level); genuine authority can be tiny: 7e−11 relative on the pendulum
+#: Lyapunov tower with d = 1000 at rest (DESIGN section 3), so the threshold sits far below that.
+RELATIVE_DEGREE_TOL = 1e-12
 
 Scalar = float | int | torch.Tensor
 

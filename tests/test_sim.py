@@ -2,13 +2,15 @@
 
 import json
 import math
+from pathlib import Path
 
 import pytest
 import torch
 from scipy.stats import beta
 
-from hdsc_torch import load_safety_layer
+from hdsc_torch import SafetyLayer, load_safety_layer
 from hdsc_torch.evaluation import clopper_pearson
+from hdsc_torch.experiment import load_config
 from hdsc_torch.sim import simulate
 from hdsc_torch.systems import ChainOfIntegrators
 
@@ -89,3 +91,12 @@ def test_train_cli_runs_the_default_config(tmp_path):
     layer = load_safety_layer(tmp_path / "safety_layer.pt")
     assert layer.system.config()["class"] == "Unicycle"
     assert any((tmp_path / "tensorboard").iterdir())
+
+
+@pytest.mark.parametrize("path", sorted((Path(__file__).parent.parent / "configs").glob("*.yaml")), ids=lambda p: p.stem)
+def test_every_config_builds_and_starts_inside_every_tower_domain(path):
+    config = load_config(path)
+    layer = SafetyLayer.from_config(config["layer"])
+    x0 = torch.tensor([config["simulation"]["x0"]], dtype=D)
+    result = layer.solve(x0)  # validates: raises if x0 is outside a tower's domain
+    assert bool(result.in_domain.all()) and bool(torch.isfinite(result.u).all())

@@ -1,0 +1,34 @@
+# The paper's two-link pendulum with elastic actuators (DESIGN 2.7), r_b = r_l = 4: swing (θ1, θ2) from
+# (−π/2, 0) to (π/2, 0) at rest while h = π² − θ1² > 0. The constants are not published: J1 = 1.0,
+# J2 = 0.5 (J1 > J2), Jm = 0.1, k = 100, xi = 1 (as in a public reproduction of Nguyen & Sreenath 2016),
+# sigma = 0.05 (the paper's). d = 1000 and Q = I as in the paper; the torque bounds are ours.
+# With d = 1000 the Lyapunov row is inactive at rest (c = 1000, |e| ≈ 3e-15 with unit weights): with
+# u_ref = 0 the QP returns u ≈ 0 there (DESIGN 2.4); learning d and the weights is a later milestone.
+# A 60 s rollout is 6,000 steps of two r = 4 towers: use the fast tower engine (the default once it lands).
+layer:
+  system:
+    class: ElasticTwoLink
+    kwargs: {J1: 1.0, J2: 0.5, Jm: 0.1, k: 100.0, xi: 1.0, sigma: 0.05}
+  barriers:
+    - function: {class: Ball, kwargs: {center: [0.0], radius: 3.141592653589793, dims: [0], safe: inside}}
+      relative_degree: 4
+      gamma: [1.0, 1.0, 1.0, 1.0]
+      alpha: [1.0, 1.0, 1.0, 1.0]
+  lyapunov:
+    function: {class: QuadraticLyapunov, kwargs: {goal: [1.5707963267948966, 0.0], dims: [0, 1], weight: 0.5}}
+    relative_degree: 4
+    upsilon: [1.0, 1.0, 1.0]
+    beta: [1.0, 1.0, 1.0]
+    d: 1000.0
+  Q: [1.0, 1.0]
+  p: 1000.0
+  u_lo: [-50.0, -50.0]
+  u_hi: [50.0, 50.0]
+  backend: exact
+  mode: elastic
+simulation:
+  x0: [-1.5707963267948966, 0.0, -1.5707963267948966, 0.0, 0.0, 0.0, 0.0, 0.0]
+  T: 60.0
+  dt: 0.01
+  trajectories: 40
+  seed: 0
