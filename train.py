@@ -21,7 +21,9 @@ DEFAULT_CONFIG = Path(__file__).parent / "configs" / "car_single_obstacle.yaml"
 
 
 def main(argv: list[str] | None = None) -> dict:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--config", type=Path, default=DEFAULT_CONFIG, help="YAML experiment config")
     parser.add_argument("--trajectories", type=int, help="override simulation.trajectories")
     parser.add_argument("--T", type=float, help="override simulation.T (seconds)")

@@ -71,7 +71,10 @@ class ClassK(nn.Module):
             raise ValueError(f"{type(self).__name__}: α must be strictly increasing on [0, 100]")
 
     def config(self) -> dict[str, Any]:
-        return {"class": type(self).__name__, "kwargs": {k: float(v.detach()) for k, v in self.gains().items()}}
+        return {
+            "class": type(self).__name__,
+            "kwargs": {k: float(v.detach()) for k, v in self.gains().items()},
+        }
 
     def extra_repr(self) -> str:
         return ", ".join(f"{k}={float(v.detach()):.4g}" for k, v in self.gains().items())

@@ -73,7 +73,9 @@ def run_closed_loop(config: dict[str, Any], output_dir: str | os.PathLike | None
     controller.infeasible, controller.calls = 0, 0
     barriers = [tower._root for tower in layer.barriers]
     start = time.perf_counter()
-    roll = simulate(layer.system, controller, x0, float(sim.get("T", 8.0)), float(sim.get("dt", 0.01)), barriers, gen)
+    roll = simulate(
+        layer.system, controller, x0, float(sim.get("T", 8.0)), float(sim.get("dt", 0.01)), barriers, gen
+    )
     seconds = time.perf_counter() - start
 
     k = int(roll.violated.sum())

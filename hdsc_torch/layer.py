@@ -154,7 +154,9 @@ class SafetyLayer(nn.Module):
         """The safe control u (B, m) at states ``x`` (B, n), in the dtype of ``u_ref`` (or of ``x``)."""
         return self.solve(x, u_ref).u
 
-    def solve(self, x: torch.Tensor, u_ref: torch.Tensor | None = None, *, validate: bool = True) -> SafetyResult:
+    def solve(
+        self, x: torch.Tensor, u_ref: torch.Tensor | None = None, *, validate: bool = True
+    ) -> SafetyResult:
         """Solve the safety QP at ``x`` (B, n) with reference ``u_ref`` (B, m) or None (= 0).
 
         With ``validate=False`` states outside a tower's domain are reported (``in_domain``) instead of
@@ -264,7 +266,9 @@ class SafetyLayer(nn.Module):
                 rows.append(-eye[i])
                 rhs.append(-lo[i])
         if not rows:
-            return torch.zeros(B, 0, n, dtype=dtype, device=device), torch.zeros(B, 0, dtype=dtype, device=device)
+            return torch.zeros(B, 0, n, dtype=dtype, device=device), torch.zeros(
+                B, 0, dtype=dtype, device=device
+            )
         return torch.stack(rows).expand(B, -1, -1), torch.stack(rhs).expand(B, -1)
 
     # -- persistence --------------------------------------------------------------------------------
@@ -293,7 +297,11 @@ class SafetyLayer(nn.Module):
         barriers = [build_tower({**c, "kind": "barrier"}, system) for c in config.get("barriers", [])]
         lyap = config.get("lyapunov")
         lyapunov = None if lyap is None else build_tower({**lyap, "kind": "lyapunov"}, system)
-        options = {k: config[k] for k in ("Q", "p", "u_lo", "u_hi", "backend", "mode", "elastic_weight") if k in config}
+        options = {
+            k: config[k]
+            for k in ("Q", "p", "u_lo", "u_hi", "backend", "mode", "elastic_weight")
+            if k in config
+        }
         return cls(system, barriers, lyapunov, **options)
 
     def save(self, path: str | os.PathLike) -> None:
@@ -330,9 +338,13 @@ def load_safety_layer(path: str | os.PathLike, map_location: str | torch.device 
     try:
         payload = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as err:  # truncated, corrupted, or not a torch file at all
-        raise ValueError(f"{path} is not a readable hdsc_torch safety-layer file ({type(err).__name__}: {err})") from None
+        raise ValueError(
+            f"{path} is not a readable hdsc_torch safety-layer file ({type(err).__name__}: {err})"
+        ) from None
     if not isinstance(payload, dict) or payload.get("format") != FILE_FORMAT:
-        raise ValueError(f"{path} is not an hdsc_torch safety-layer file (format {_get(payload, 'format')!r})")
+        raise ValueError(
+            f"{path} is not an hdsc_torch safety-layer file (format {_get(payload, 'format')!r})"
+        )
     if payload.get("version") != FILE_VERSION:
         raise ValueError(
             f"{path} has safety-layer file version {payload.get('version')!r}; this hdsc_torch reads version "

@@ -94,7 +94,9 @@ def simulate(
                 ua = controller(xa)
             u[idx] = ua.detach().to(x.dtype)
             f, G, S = system.dynamics(xa)
-            noise = torch.randn(idx.numel(), system.noise_dim, dtype=x.dtype, device=x.device, generator=generator)
+            noise = torch.randn(
+                idx.numel(), system.noise_dim, dtype=x.dtype, device=x.device, generator=generator
+            )
             drift = f + torch.einsum("bnm,bm->bn", G, u[idx])
             x_next = xa + drift * dt + torch.einsum("bnw,bw->bn", S, noise) * dt**0.5
             s2 = torch.stack([_diffusion_of(h, system, xa) for h in barriers], 1) if barriers else None
@@ -114,4 +116,6 @@ def simulate(
     violated = (h_all <= 0).any(dim=2).any(dim=0) if barriers else torch.zeros(B, dtype=torch.bool)
     bridge = torch.where(violated, torch.ones_like(log_no_cross), -torch.expm1(log_no_cross))
     t = torch.arange(steps + 1, dtype=x0.dtype, device=x0.device) * dt
-    return Rollout(t, torch.stack(xs), torch.stack(us) if us else x.new_zeros(0, B, m), h_all, violated, bridge)
+    return Rollout(
+        t, torch.stack(xs), torch.stack(us) if us else x.new_zeros(0, B, m), h_all, violated, bridge
+    )

@@ -21,8 +21,11 @@ Both towers are ``nn.Module``s whose learnable parameters (log γ_i or log υ_i,
 gradients from the rows; the rows are differentiable with respect to x as well. They compute in float64 by
 default (DESIGN section 3: the reciprocal chain makes |b| tiny next to |a|; float32 loses the row).
 
-How the rows are computed is an *engine*, chosen with ``engine=``: ``"reference"`` is plain nested autograd
-(:mod:`hdsc_torch.engines.reference`), exact and exponential in the relative degree.
+How the rows are computed is an *engine*, chosen with ``engine=``: ``"fast"`` (the default) captures f, G,
+Σ and h once, derives the tower symbolically with the exact Itô chain rule and runs the emitted elementwise
+torch code (:mod:`hdsc_torch.engines.fast`), falling back to the reference with a warning where it cannot;
+``"reference"`` is plain nested autograd (:mod:`hdsc_torch.engines.reference`), exact and exponential in
+the relative degree — the oracle the fast engine is tested against.
 """
 
 from __future__ import annotations
@@ -204,7 +207,9 @@ class _Tower(nn.Module):
                     f"but |∇{name}·G| = {float(lie[s, i]):.3g} at sample {s} (the relative degree is {i + 1} "
                     "or the function is wrong)"
                 )
-        if bool(zero[:, -1].all()):
+        # b ≡ 0 only where L_G vanishes exactly: genuine authority can be 1e−17 of ‖∇ψ‖‖G‖ (a chain at r = 5
+        # with small γ), far below any rounding threshold, and is not a wrong relative degree.
+        if bool((lie[:, -1] == 0).all()):
             raise ValueError(
                 f"relative_degree={r} contradicts the system: the top row has b ≡ 0 (∇{names[-1]}·G = 0 "
                 f"at all {ev.b.shape[0]} states); the relative degree is higher than {r}, or the states "
@@ -224,7 +229,8 @@ class BarrierTower(_Tower):
         relative_degree: r_b ≥ 1.
         gamma: r_b positive weights γ_0 … γ_{r_b−1} (a single float is repeated).
         alpha: r_b class-K modules α_0 … α_{r_b−1}, or floats k meaning ``Linear(k)`` (one is repeated).
-        engine: ``"reference"`` (nested autograd).
+        engine: ``"fast"`` (default: the tower derived symbolically once and emitted as torch code,
+            :mod:`hdsc_torch.engines.fast`) or ``"reference"`` (nested autograd, the test oracle).
         dtype: computation dtype, float64 by default.
     """
 
@@ -238,7 +244,7 @@ class BarrierTower(_Tower):
         gamma: Sequence[Scalar] | Scalar = 1.0,
         alpha: Sequence[ClassK | Scalar] | ClassK | Scalar = 1.0,
         *,
-        engine: str = "reference",
+        engine: str = "fast",
         dtype: torch.dtype = torch.float64,
     ):
         r = relative_degree if isinstance(relative_degree, int) else 0
@@ -284,7 +290,7 @@ class LyapunovTower(_Tower):
         d: Scalar = 0.0,
         *,
         decay: float = 0.0,
-        engine: str = "reference",
+        engine: str = "fast",
         dtype: torch.dtype = torch.float64,
     ):
         r = relative_degree if isinstance(relative_degree, int) else 1
@@ -376,6 +382,13 @@ def build_tower(config: dict, system: ControlAffineSDE) -> BarrierTower | Lyapun
         if r == 1:
             upsilon, class_k = 1.0, 1.0
         return LyapunovTower(
-            system, function, r, upsilon, class_k, config.get("d", 0.0), decay=config.get("decay", 0.0), **common
+            system,
+            function,
+            r,
+            upsilon,
+            class_k,
+            config.get("d", 0.0),
+            decay=config.get("decay", 0.0),
+            **common,
         )
     raise ValueError(f"tower kind must be 'barrier' or 'lyapunov', got {kind!r}")

@@ -81,7 +81,7 @@ def test_layer_matches_quadprog_on_its_rows():
     ref = quadprog_reference(res, u_ref, np.diag([1000.0, 10.0]), 1000.0)
     np.testing.assert_allclose(res.u.detach().numpy(), ref[:, :2], atol=1e-8, rtol=1e-8)
     np.testing.assert_allclose(res.delta.detach().numpy(), ref[:, 2], atol=1e-8)
-    assert float(res.barrier_violation.max()) < 1e-9
+    assert float(res.barrier_violation.detach().max()) < 1e-9
     # a mixture: some samples have an active bound, some not
     at_bound = ((res.u - torch.tensor(U_HI, dtype=D)).abs() < 1e-9) | (
         (res.u - torch.tensor(U_LO, dtype=D)).abs() < 1e-9
@@ -97,7 +97,7 @@ def test_all_rows_inactive_returns_the_reference():
     u_ref = torch.tensor([[0.3, -0.2], [-0.9, 0.9]], dtype=D)
     res = layer.solve(x, u_ref)
     torch.testing.assert_close(res.u, u_ref, atol=1e-12, rtol=0)
-    assert float((res.a + torch.einsum("bkm,bm->bk", res.b, res.u)).min()) > 0.1  # slack indeed
+    assert float((res.a + torch.einsum("bkm,bm->bk", res.b, res.u)).detach().min()) > 0.1  # slack indeed
 
 
 def test_u_ref_outside_the_box_is_projected_when_rows_are_slack():
@@ -108,49 +108,6 @@ def test_u_ref_outside_the_box_is_projected_when_rows_are_slack():
     res = layer.solve(x, torch.tensor([[5.0, -7.0]], dtype=D))
     torch.testing.assert_close(res.u, torch.tensor([[1.0, -1.0]], dtype=D), atol=1e-12, rtol=0)
     assert bool(res.feasible.all())
-
-
-def test_all_rows_inactive_returns_the_reference():
-    car = Unicycle(sigma=0.1)
-    far = BarrierTower(car, Ball([30.0, 30.0], 0.5), 2)
-    layer = SafetyLayer(car, [far], None, Q=[1.0, 1.0], u_lo=[-1.0, -1.0], u_hi=[1.0, 1.0])
-    x = torch.tensor([[0.0, 0.0, 0.0, 1.0], [1.0, -1.0, 2.0, 0.5]], dtype=D)
-    u_ref = torch.tensor([[0.3, -0.2], [-0.9, 0.9]], dtype=D)
-    res = layer.solve(x, u_ref)
-    torch.testing.assert_close(res.u, u_ref, atol=1e-12, rtol=0)
-    assert float((res.a + torch.einsum("bkm,bm->bk", res.b, res.u)).min()) > 0.1  # slack indeed
-
-
-def test_u_ref_outside_the_box_is_projected_when_rows_are_slack():
-    car = Unicycle(sigma=0.1)
-    far = BarrierTower(car, Ball([30.0, 30.0], 0.5), 2)  # far away: its row is slack for small u
-    layer = SafetyLayer(car, [far], None, Q=[1.0, 1.0], u_lo=[-1.0, -1.0], u_hi=[1.0, 1.0])
-    x = torch.tensor([[0.0, 0.0, 0.0, 1.0]], dtype=D)
-    res = layer.solve(x, torch.tensor([[5.0, -7.0]], dtype=D))
-    torch.testing.assert_close(res.u, torch.tensor([[1.0, -1.0]], dtype=D), atol=1e-12, rtol=0)
-    assert bool(res.feasible.all())
-
-
-def test_active_box_and_active_barrier_at_once():
-    car = Unicycle(sigma=0.1)
-    tower = BarrierTower(car, Ball([3.0, 2.5], 0.6), 2, gamma=[1.0, 1.0], alpha=[2.0, 2.0])
-    layer = SafetyLayer(car, [tower], None, Q=[1.0, 1.0], u_lo=[-10.0, -3.0], u_hi=[10.0, 3.0])
-    x = torch.tensor([[2.0, 1.2, 0.6, 1.0]], dtype=D)
-    a, b = tower.constraint(x)
-    # a reference that breaks the barrier row and pushes u_v past its bound
-    u_ref = torch.tensor([[0.0, 5.0]], dtype=D)
-    assert float(a + (b * u_ref).sum()) < 0
-    res = layer.solve(x, u_ref)
-    ref = quadprog.solve_qp(
-        np.eye(2),
-        u_ref[0].numpy(),
-        np.array([b[0].detach().numpy(), [1, 0], [-1, 0], [0, 1], [0, -1]]).T,
-        np.array([-float(a), -10, -10, -3, -3]),
-    )[0]
-    np.testing.assert_allclose(res.u[0].detach().numpy(), ref, atol=1e-9)
-    row = float(a + (b * res.u).sum())
-    assert abs(row) < 1e-8 * max(1.0, abs(float(a)))  # the barrier row is active …
-    assert abs(float(res.u[0, 1]) - 3.0) < 1e-9  # … and so is the bound u_v ≤ 3
 
 
 def single_barrier_layer(**kwargs):
@@ -178,7 +135,7 @@ def test_active_box_and_active_barrier_at_once():
     assert both.numel() >= 5, "the sample must contain cases with a box bound and the barrier active at once"
     for i in both.tolist():
         C = np.array([res.b[i, 0].detach().numpy(), [1, 0], [-1, 0], [0, 1], [0, -1]]).T
-        bvec = np.array([-float(res.a[i, 0]), U_LO[0], -U_HI[0], U_LO[1], -U_HI[1]])
+        bvec = np.array([-float(res.a[i, 0].detach()), U_LO[0], -U_HI[0], U_LO[1], -U_HI[1]])
         ref = quadprog.solve_qp(np.eye(2), u_ref[i].numpy(), C, bvec)[0]
         np.testing.assert_allclose(res.u[i].detach().numpy(), ref, atol=1e-8)
 

@@ -26,7 +26,9 @@ def test_euler_maruyama_noise_scales_with_sqrt_dt(dt):
     """dx = σ dW: Var x_T = σ² T whatever the step (a dt^1.5 scaling would shrink it with dt)."""
     system = ChainOfIntegrators(1, sigma=0.7)
     N, T = 20_000, 1.0
-    roll = simulate(system, zero_control, torch.zeros(N, 1, dtype=D), T, dt, generator=torch.Generator().manual_seed(3))
+    roll = simulate(
+        system, zero_control, torch.zeros(N, 1, dtype=D), T, dt, generator=torch.Generator().manual_seed(3)
+    )
     var = float(roll.x[-1, :, 0].var())
     # the sample variance of N normals has relative standard deviation √(2/(N−1)) ≈ 1 %
     assert abs(var - 0.49 * T) < 4 * 0.49 * math.sqrt(2 / (N - 1))
@@ -42,14 +44,19 @@ def test_brownian_bridge_corrects_missed_crossings():
     exact = math.erfc(x0 / (sigma * math.sqrt(T) * math.sqrt(2)))  # 2Φ(−a) = erfc(a/√2)
     system = ChainOfIntegrators(1, sigma=sigma)
     roll = simulate(
-        system, zero_control, torch.full((N, 1), x0, dtype=D), T, 0.05, [lambda x: x[:, 0]],
+        system,
+        zero_control,
+        torch.full((N, 1), x0, dtype=D),
+        T,
+        0.05,
+        [lambda x: x[:, 0]],
         torch.Generator().manual_seed(5),
     )
     discrete = float(roll.violated.double().mean())
     corrected = roll.bridge_probability
     est, se = float(corrected.mean()), float(corrected.std() / math.sqrt(N))
     assert abs(est - exact) < 4 * se, (est, exact, se)
-    lo, hi = clopper_pearson(int(roll.violated.sum()), N)
+    _, hi = clopper_pearson(int(roll.violated.sum()), N)
     assert hi < exact  # the uncorrected rate is biased low, beyond its own confidence interval
     assert discrete < est
     # violated trajectories are frozen at their first non-positive h
@@ -93,7 +100,9 @@ def test_train_cli_runs_the_default_config(tmp_path):
     assert any((tmp_path / "tensorboard").iterdir())
 
 
-@pytest.mark.parametrize("path", sorted((Path(__file__).parent.parent / "configs").glob("*.yaml")), ids=lambda p: p.stem)
+@pytest.mark.parametrize(
+    "path", sorted((Path(__file__).parent.parent / "configs").glob("*.yaml")), ids=lambda p: p.stem
+)
 def test_every_config_builds_and_starts_inside_every_tower_domain(path):
     config = load_config(path)
     layer = SafetyLayer.from_config(config["layer"])

@@ -3,6 +3,7 @@
 import math
 
 import numpy as np
+import pytest
 import sympy as sp
 import torch
 from _sympy_towers import barrier_rows, lambdify, lyapunov_rows
@@ -14,6 +15,9 @@ from hdsc_torch.classk import Cubic, Linear
 from hdsc_torch.systems import ChainOfIntegrators, ElasticTwoLink, Unicycle
 
 D = torch.float64
+# Both engines are checked against the independent derivations; the fast one is also checked against the
+# reference engine in test_fast_engine.py.
+ENGINES = pytest.mark.parametrize("engine", ["reference", "fast"])
 
 
 def car_h(x):
@@ -95,11 +99,12 @@ def car_states(n):
 # -- relative degree 1: Clark's stochastic reciprocal CBF, by hand --------------------------------------
 
 
-def test_relative_degree_one_is_clarks_condition():
+@ENGINES
+def test_relative_degree_one_is_clarks_condition(engine):
     """ψ_1 = k h − 𝓛_u(γ/h) with 𝓛_u(γ/h) = −γ 𝓛_u h/h² + γ‖∇hᵀΣ‖²/h³, h = 1 − ‖x‖², ∇h = −2x, ∇²h = −2I."""
     system = NoisySingleIntegrator2()
     gamma, k = 0.7, 1.9
-    tower = BarrierTower(system, lambda x: 1 - (x**2).sum(1), 1, gamma=[gamma], alpha=[k])
+    tower = BarrierTower(system, lambda x: 1 - (x**2).sum(1), 1, gamma=[gamma], alpha=[k], engine=engine)
     x = 0.5 * (torch.rand(16, 2, dtype=D) - 0.5)
     a, b = tower.constraint(x)
 
@@ -118,10 +123,11 @@ def test_relative_degree_one_is_clarks_condition():
 # -- top rows against sympy -----------------------------------------------------------------------------
 
 
-def test_car_barrier_r2_matches_sympy():
+@ENGINES
+def test_car_barrier_r2_matches_sympy(engine):
     car = Unicycle(sigma=0.2)
     gammas, ks = [0.8, 1.3], [2.0, 0.7]
-    tower = BarrierTower(car, car_h, 2, gamma=gammas, alpha=ks)
+    tower = BarrierTower(car, car_h, 2, gamma=gammas, alpha=ks, engine=engine)
     x = car_states(12)
     levels = tower.levels(x)
     a, b = tower.constraint(x)
@@ -136,9 +142,12 @@ def test_car_barrier_r2_matches_sympy():
     assert np.abs(ref_b).max() > 1e-6  # the row has control authority: the comparison is not vacuous
 
 
-def test_car_lyapunov_r2_matches_sympy_with_cubic_beta_and_decay():
+@ENGINES
+def test_car_lyapunov_r2_matches_sympy_with_cubic_beta_and_decay(engine):
     car = Unicycle(sigma=0.1)
-    tower = LyapunovTower(car, car_V, 2, upsilon=[0.6], beta=[Cubic(1.5, 0.2)], d=8.0, decay=0.3)
+    tower = LyapunovTower(
+        car, car_V, 2, upsilon=[0.6], beta=[Cubic(1.5, 0.2)], d=8.0, decay=0.3, engine=engine
+    )
     x = car_states(10)
     levels = tower.levels(x)
     c, e = tower.constraint(x)
@@ -154,9 +163,10 @@ def test_car_lyapunov_r2_matches_sympy_with_cubic_beta_and_decay():
     assert_rows_close(e.detach(), ref_e)
 
 
-def test_lyapunov_r1_is_margin_minus_generator():
+@ENGINES
+def test_lyapunov_r1_is_margin_minus_generator(engine):
     car = Unicycle(sigma=0.1)
-    tower = LyapunovTower(car, lambda x: 0.5 * x[:, 3] ** 2, 1, d=0.5)
+    tower = LyapunovTower(car, lambda x: 0.5 * x[:, 3] ** 2, 1, d=0.5, engine=engine)
     x = car_states(6)
     c, e = tower.constraint(x)
     v = x[:, 3]
@@ -166,11 +176,12 @@ def test_lyapunov_r1_is_margin_minus_generator():
     assert tower.levels(x).shape == (6, 0)
 
 
-def test_pendulum_barrier_r4_matches_sympy():
+@ENGINES
+def test_pendulum_barrier_r4_matches_sympy(engine):
     params = dict(J1=1.2, J2=0.6, Jm=0.1, k=100.0, xi=1.0, sigma=0.05)
     system = ElasticTwoLink(**params)
     gammas, ks = [1.0, 0.9, 1.1, 0.8], [3.0, 2.0, 1.5, 1.0]
-    tower = BarrierTower(system, pendulum_h, 4, gamma=gammas, alpha=ks)
+    tower = BarrierTower(system, pendulum_h, 4, gamma=gammas, alpha=ks, engine=engine)
     x = torch.zeros(3, 8, dtype=D)
     x[:, 0] = torch.tensor([-1.5, -0.4, 0.9])
     x[:, 2] = x[:, 0] + torch.tensor([0.001, -0.002, 0.0005])
@@ -188,11 +199,12 @@ def test_pendulum_barrier_r4_matches_sympy():
     assert np.abs(ref_b[:, 0]).min() > 0
 
 
-def test_offspan_state_dependent_noise_r3_matches_sympy():
+@ENGINES
+def test_offspan_state_dependent_noise_r3_matches_sympy(engine):
     """Σ(x) depends on the state and its columns are not in span G: detaching Σ would break level 3."""
     system = OffSpanNoise3()
     gammas, alphas = [0.5, 0.7, 0.9], [2.0, Cubic(1.0, 0.3), 1.2]
-    tower = BarrierTower(system, lambda x: 1 - x[:, 0] ** 2, 3, gamma=gammas, alpha=alphas)
+    tower = BarrierTower(system, lambda x: 1 - x[:, 0] ** 2, 3, gamma=gammas, alpha=alphas, engine=engine)
     x = torch.stack([0.6 * (torch.rand(8) - 0.5), 0.2 * torch.randn(8), 0.2 * torch.randn(8)], 1).to(D)
     levels = tower.levels(x)
     a, b = tower.constraint(x)
@@ -207,7 +219,8 @@ def test_offspan_state_dependent_noise_r3_matches_sympy():
     assert_rows_close(b.detach(), ref_b)
 
 
-def test_detaching_sigma_would_be_detected():
+@ENGINES
+def test_detaching_sigma_would_be_detected(engine):
     """The sympy oracle is sensitive to the detach bug: a tower with Σ frozen at x gives a different row."""
     system = OffSpanNoise3()
     x = torch.tensor([[0.2, 0.1, -0.1]], dtype=D)
@@ -216,14 +229,17 @@ def test_detaching_sigma_would_be_detected():
         def sigma(self, z):
             return system.sigma(x).expand(z.shape[0], 3, 2)  # Σ(x) constant in z: the detached version
 
-    a_true, _ = BarrierTower(system, lambda z: 1 - z[:, 0] ** 2, 3).constraint(x)
-    a_frozen, _ = BarrierTower(Frozen(), lambda z: 1 - z[:, 0] ** 2, 3).constraint(x)
+    a_true, _ = BarrierTower(system, lambda z: 1 - z[:, 0] ** 2, 3, engine=engine).constraint(x)
+    a_frozen, _ = BarrierTower(Frozen(), lambda z: 1 - z[:, 0] ** 2, 3, engine=engine).constraint(x)
     assert abs(float((a_true - a_frozen).detach())) > 1e-6 * abs(float(a_true.detach()))
 
 
-def test_chain_r3_matches_sympy_with_state_dependent_noise():
+@ENGINES
+def test_chain_r3_matches_sympy_with_state_dependent_noise(engine):
     system = ChainOfIntegrators(3, sigma=0.1, rho=0.5)
-    tower = BarrierTower(system, lambda x: 1 - x[:, 0] ** 2 - 0.1 * x[:, 0] ** 4, 3, gamma=0.5, alpha=2.0)
+    tower = BarrierTower(
+        system, lambda x: 1 - x[:, 0] ** 2 - 0.1 * x[:, 0] ** 4, 3, gamma=0.5, alpha=2.0, engine=engine
+    )
     x = torch.stack([0.4 * (torch.rand(6) - 0.5), 0.1 * torch.randn(6), 0.1 * torch.randn(6)], 1).to(D)
     a, b = tower.constraint(x)
     xs = sp.symbols("x0:3")
@@ -254,20 +270,29 @@ def _gradcheck_tower(tower, x):
     return names
 
 
-def test_gradcheck_car_barrier_all_parameters_and_x():
-    tower = BarrierTower(Unicycle(sigma=0.2), car_h, 2, gamma=[0.8, 1.3], alpha=[Cubic(1.0, 0.1), 0.7])
+@ENGINES
+def test_gradcheck_car_barrier_all_parameters_and_x(engine):
+    tower = BarrierTower(
+        Unicycle(sigma=0.2), car_h, 2, gamma=[0.8, 1.3], alpha=[Cubic(1.0, 0.1), 0.7], engine=engine
+    )
     names = _gradcheck_tower(tower, car_states(2))
     assert set(names) == {"log_weights", "class_k.0.log_k", "class_k.0.log_c", "class_k.1.log_k"}
 
 
-def test_gradcheck_car_lyapunov_all_parameters_and_x():
-    tower = LyapunovTower(Unicycle(sigma=0.2), car_V, 2, upsilon=[0.5], beta=[Cubic(1.2, 0.3)], d=3.0)
+@ENGINES
+def test_gradcheck_car_lyapunov_all_parameters_and_x(engine):
+    tower = LyapunovTower(
+        Unicycle(sigma=0.2), car_V, 2, upsilon=[0.5], beta=[Cubic(1.2, 0.3)], d=3.0, engine=engine
+    )
     names = _gradcheck_tower(tower, car_states(2))
     assert set(names) == {"log_weights", "class_k.0.log_k", "class_k.0.log_c", "d"}
 
 
-def test_gradcheck_offspan_r3():
-    tower = BarrierTower(OffSpanNoise3(), lambda x: 1 - x[:, 0] ** 2, 3, gamma=[0.5, 0.7, 0.9], alpha=2.0)
+@ENGINES
+def test_gradcheck_offspan_r3(engine):
+    tower = BarrierTower(
+        OffSpanNoise3(), lambda x: 1 - x[:, 0] ** 2, 3, gamma=[0.5, 0.7, 0.9], alpha=2.0, engine=engine
+    )
     x = torch.tensor([[0.1, 0.05, -0.1], [-0.2, 0.0, 0.1]], dtype=D)
     _gradcheck_tower(tower, x)
 
@@ -281,7 +306,7 @@ def test_gradients_reach_h_module_parameters():
         def forward(self, x):
             return (x[:, 0] - 3.0) ** 2 + (x[:, 1] - 2.5) ** 2 - self.radius**2
 
-    tower = BarrierTower(Unicycle(), Obstacle(), 2)
+    tower = BarrierTower(Unicycle(), Obstacle(), 2, engine="reference")
     assert "root_module.radius" in dict(tower.named_parameters())
     a, _ = tower.constraint(car_states(3))
     a.sum().backward()
