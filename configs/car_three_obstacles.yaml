@@ -7,16 +7,16 @@ layer:
   barriers:
     - function: {class: Ball, kwargs: {center: [1.0, 1.0], radius: 0.4, dims: [0, 1], safe: outside}}
       relative_degree: 2
-      gamma: [1.0, 1.0]
-      alpha: [5.0, 5.0]
+      gamma: [10.0, 10.0]
+      alpha: [1.0, 1.0]
     - function: {class: Ball, kwargs: {center: [1.0, 4.0], radius: 0.4, dims: [0, 1], safe: outside}}
       relative_degree: 2
-      gamma: [1.0, 1.0]
-      alpha: [5.0, 5.0]
+      gamma: [10.0, 10.0]
+      alpha: [1.0, 1.0]
     - function: {class: Ball, kwargs: {center: [3.0, 2.5], radius: 0.6, dims: [0, 1], safe: outside}}
       relative_degree: 2
-      gamma: [1.0, 1.0]
-      alpha: [5.0, 5.0]
+      gamma: [10.0, 10.0]
+      alpha: [1.0, 1.0]
   lyapunov:
     function: {class: QuadraticLyapunov, kwargs: {goal: [4.0, 4.0], dims: [0, 1], weight: 0.5}}
     relative_degree: 2
@@ -33,5 +33,5 @@ simulation:
   x0: [0.0, 0.0, 0.0, 1.0]
   T: 8.0
   dt: 0.01
-  trajectories: 32
+  trajectories: 1000
   seed: 0
