@@ -8,15 +8,15 @@ layer:
     - function: {class: Ball, kwargs: {center: [1.0, 1.0], radius: 0.4, dims: [0, 1], safe: outside}}
       relative_degree: 2
       gamma: [10.0, 10.0]
-      alpha: [1.0, 1.0]
+      alpha: [4.0, 4.0]
     - function: {class: Ball, kwargs: {center: [1.0, 4.0], radius: 0.4, dims: [0, 1], safe: outside}}
       relative_degree: 2
       gamma: [10.0, 10.0]
-      alpha: [1.0, 1.0]
+      alpha: [4.0, 4.0]
     - function: {class: Ball, kwargs: {center: [3.0, 2.5], radius: 0.6, dims: [0, 1], safe: outside}}
       relative_degree: 2
       gamma: [10.0, 10.0]
-      alpha: [1.0, 1.0]
+      alpha: [4.0, 4.0]
   lyapunov:
     function: {class: QuadraticLyapunov, kwargs: {goal: [4.0, 4.0], dims: [0, 1], weight: 0.5}}
     relative_degree: 2

@@ -63,6 +63,7 @@ def run_closed_loop(config: dict[str, Any], output_dir: str | os.PathLike | None
     n_traj = int(sim.get("trajectories", 64))
     x0 = torch.tensor(sim["x0"], dtype=torch.float64, device=device).expand(n_traj, -1).clone()
     gen = torch.Generator(device=device).manual_seed(seed)
+    layer.solve(x0[:1])  # x0 must lie in every tower's domain: a clear error naming the level otherwise
 
     def controller(x: torch.Tensor) -> torch.Tensor:
         result = layer.solve(x, validate=False)

@@ -39,6 +39,11 @@ from hdsc_torch.systems.base import ControlAffineSDE, build_system
 from hdsc_torch.towers import BarrierTower, LyapunovTower, build_tower
 
 FILE_FORMAT = "hdsc_torch.SafetyLayer"
+#: The δ weight p s² (in the scaled variable δ̂, see ``_solve_qp``) is capped at this multiple of the largest
+#: control weight. Past it the QP is lexicographic in effect (minimise δ first) and the active-set solver's
+#: tolerances are exhausted: measured, the exact backend (and quadprog) lose the solution at a ratio of 2e11
+#: but not at 1e8, where the control differs from the uncapped optimum by the fraction 1e−8 of the trade-off.
+_MAX_WEIGHT_RATIO = 1e8
 FILE_VERSION = 1
 
 
@@ -203,7 +208,10 @@ class SafetyLayer(nn.Module):
                 raise InfeasibleQPError(idx.tolist(), B)
             c_i = None if c is None else c[idx]
             e_i = None if e is None else e[idx]
-            u_el, d_el, _ = self._solve_qp(a[idx], b[idx], c_i, e_i, u_ref[idx], soft=True)
+            u_el, d_el, ok = self._solve_qp(a[idx], b[idx], c_i, e_i, u_ref[idx], soft=True)
+            # the elastic problem is feasible by construction; should the solver still fail, the control
+            # at least respects the actuator bounds (the sample stays flagged infeasible)
+            u_el = torch.where(ok[:, None], u_el, torch.maximum(torch.minimum(u_el, self.u_hi), self.u_lo))
             u = u.index_put((idx,), u_el)
             delta = delta.index_put((idx,), d_el)
         violation = torch.relu(-(a + torch.einsum("bkm,bm->bk", b, u)))
@@ -218,9 +226,7 @@ class SafetyLayer(nn.Module):
         n_slack = K if soft else 0
         n = m + n_delta + n_slack
         H = torch.zeros(n, n, dtype=dtype, device=device)
-        H[:m, :m] = self.Q.to(dtype)
-        if n_delta:
-            H[m, m] = self.p
+        H[:m, :m] = self.Q.to(dtype)  # the δ entry is set with the Lyapunov row below
         if n_slack:  # ρ relative to the control weight, so that breaking a row costs more than any control
             rho = self.elastic_weight * float(torch.diagonal(self.Q).max())
             H[m + n_delta :, m + n_delta :] = rho * torch.eye(K, dtype=dtype, device=device)
@@ -239,10 +245,23 @@ class SafetyLayer(nn.Module):
         if n_slack:
             Gb = torch.cat([Gb, -torch.eye(K, dtype=dtype, device=device).expand(B, K, K)], dim=2)
         G_rows, h_rows = [Gb], [hb]
-        if c is not None:  # Lyapunov row: −eᵀu − δ ≤ c
-            Gl, hl = unit(torch.cat([-e, -torch.ones_like(c)[:, None]], dim=1), c)
+        delta_scale = None
+        if c is not None:
+            # Lyapunov row −eᵀu − δ ≤ c, in the variable δ̂ = δ / s with s = max(‖(e, c)‖, 1) (detached):
+            # −(e/s)ᵀu − δ̂ ≤ c/s, cost ½ p s² δ̂². The same problem, but δ̂ stays O(1) where the tower's
+            # values are huge (χ_1 → 0⁺ near the edge of its domain gives |c| ~ 1e5), which would otherwise
+            # leave δ a coefficient of 1e−6 after row normalisation and no solver a usable tolerance.
+            delta_scale = (
+                torch.linalg.vector_norm(torch.cat([e, c[:, None]], dim=1), dim=1).detach().clamp_min(1.0)
+            )
+            Gl = torch.cat([-e / delta_scale[:, None], -torch.ones_like(c)[:, None]], dim=1)
+            hl = c / delta_scale
             G_rows.append(torch.cat([Gl, e.new_zeros(B, n_slack)], dim=1)[:, None, :])
             h_rows.append(hl[:, None])
+            H = H.expand(B, n, n).clone()
+            H[:, m, m] = (self.p * delta_scale**2).clamp_max(
+                _MAX_WEIGHT_RATIO * float(torch.diagonal(self.Q).max())
+            )
         G = torch.cat(G_rows, dim=1)
         h = torch.cat(h_rows, dim=1)
         box_G, box_h = self._box_rows(B, n, dtype, device)
@@ -250,7 +269,7 @@ class SafetyLayer(nn.Module):
         h = torch.cat([h, box_h], dim=1)
         sol = qp.solve(H, q, G, h, backend=self.backend)
         z = sol.z
-        delta = z[:, m] if n_delta else z.new_zeros(B)
+        delta = z[:, m] * delta_scale if n_delta else z.new_zeros(B)
         return z[:, :m], delta, sol.feasible
 
     def _box_rows(self, B: int, n: int, dtype: torch.dtype, device: torch.device):

@@ -1,5 +1,7 @@
 """SafetyLayer: the assembled QP against quadprog, infeasibility, persistence, use inside other models."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import quadprog
@@ -148,7 +150,10 @@ def test_infeasible_samples_are_flagged_never_nan_elastic_reports_violation():
     bad = ~res.feasible
     assert 0 < int(bad.sum()) < x.shape[0]
     assert bool(torch.isfinite(res.u).all()) and bool(torch.isfinite(res.delta).all())
-    assert float(res.barrier_violation[bad].detach().min()) > 0 and float(res.barrier_violation[~bad].detach().max()) < 1e-9
+    assert (
+        float(res.barrier_violation[bad].detach().min()) > 0
+        and float(res.barrier_violation[~bad].detach().max()) < 1e-9
+    )
     assert bool(((res.u >= -0.05 - 1e-12) & (res.u <= 0.05 + 1e-12)).all())  # the box always holds
     # the elastic solution breaks the row by the least amount the box allows: compare with a scan
     i = int(torch.nonzero(bad)[0])
@@ -280,3 +285,25 @@ def test_loaded_layer_inside_another_model_trains_one_step(tmp_path):
     assert model.safety.barriers[0].log_weights.grad is not None
     opt.step()
     assert any(not torch.equal(b, p) for b, p in zip(before, model.policy.parameters(), strict=True))
+
+
+def test_huge_lyapunov_row_near_the_edge_of_its_domain_is_solved():
+    """Nearly stopped (v = 0.002): χ_1 → 0⁺, the Lyapunov row is c ≈ −4e5, e ≈ (0.4, 9e4); solved, in the box.
+
+    A regression from a three-obstacle rollout: before δ was rescaled the solver reported it infeasible and
+    the elastic fallback returned u_v = 5 outside u_v ≤ 3. Minimising δ dominates: u = (u_θ max, u_v max).
+    """
+    from hdsc_torch.experiment import load_config
+
+    config = load_config(Path(__file__).parent.parent / "configs" / "car_three_obstacles.yaml")
+    layer = SafetyLayer.from_config(config["layer"])
+    x = torch.tensor(
+        [[0.058332854586544115, 1.2799860308984712, 0.06101506107412315, 0.00198832905642143]], dtype=D
+    )
+    res = layer.solve(x)
+    assert float(res.c.detach()) < -1e5
+    assert bool(res.feasible.all())
+    # within the 1e−8 trade-off of the capped δ weight (layer._MAX_WEIGHT_RATIO)
+    torch.testing.assert_close(res.u, torch.tensor([[10.0, 3.0]], dtype=D), atol=1e-7, rtol=0)
+    row = res.c + (res.e * res.u).sum(1) + res.delta
+    assert abs(float(row.detach())) < 1e-6 * abs(float(res.c.detach()))  # δ closes the Lyapunov row exactly
