@@ -21,7 +21,9 @@ from typing import Any, ClassVar
 import torch
 from torch import nn
 
-_REGISTRY: dict[str, type[ClassK]] = {}
+from hdsc_torch._config import Registry
+
+_FAMILIES = Registry("class-K family")
 
 
 class ClassK(nn.Module):
@@ -31,7 +33,7 @@ class ClassK(nn.Module):
 
     def __init_subclass__(cls, **kwargs: Any) -> None:
         super().__init_subclass__(**kwargs)
-        _REGISTRY[cls.__name__] = cls
+        _FAMILIES.register(cls)
 
     def __init__(self, dtype: torch.dtype = torch.float64, **gains: float):
         super().__init__()
@@ -120,7 +122,4 @@ def as_class_k(value: ClassK | float | int | torch.Tensor, name: str, dtype: tor
 
 def build_class_k(config: dict[str, Any], dtype: torch.dtype = torch.float64) -> ClassK:
     """Rebuild a class-K module from :meth:`ClassK.config` output."""
-    name = config.get("class")
-    if name not in _REGISTRY:
-        raise ValueError(f"unknown class-K family {name!r}; known: {sorted(_REGISTRY)}")
-    return _REGISTRY[name](**config.get("kwargs", {}), dtype=dtype)
+    return _FAMILIES.build(config, dtype=dtype)

@@ -16,14 +16,15 @@ x_I are the state components with indices ``dims``.
 
 from __future__ import annotations
 
-import inspect
 from collections.abc import Sequence
 from typing import Any, Literal
 
 import torch
 from torch import nn
 
-_REGISTRY: dict[str, type[StateFunction]] = {}
+from hdsc_torch._config import Registry, init_kwargs
+
+_FUNCTIONS = Registry("state function")
 
 
 class StateFunction(nn.Module):
@@ -31,27 +32,15 @@ class StateFunction(nn.Module):
 
     def __init_subclass__(cls, **kwargs: Any) -> None:
         super().__init_subclass__(**kwargs)
-        _REGISTRY[cls.__name__] = cls
+        _FUNCTIONS.register(cls)
 
     def config(self) -> dict[str, Any]:
-        kwargs = {}
-        for name, param in inspect.signature(type(self).__init__).parameters.items():
-            if name == "self" or param.kind in (param.VAR_POSITIONAL, param.VAR_KEYWORD):
-                continue
-            value = getattr(self, name)
-            kwargs[name] = value.tolist() if isinstance(value, torch.Tensor) else value
-        return {"class": type(self).__name__, "kwargs": kwargs}
+        return {"class": type(self).__name__, "kwargs": init_kwargs(self)}
 
 
 def build_function(config: dict[str, Any]) -> StateFunction:
     """Rebuild a :class:`StateFunction` from its :meth:`StateFunction.config`."""
-    name = config.get("class")
-    if name not in _REGISTRY:
-        raise ValueError(
-            f"unknown state function {name!r}; known: {sorted(_REGISTRY)} "
-            "(import the module that defines a user function before loading)"
-        )
-    return _REGISTRY[name](**config.get("kwargs", {}))
+    return _FUNCTIONS.build(config)
 
 
 def _vector(name: str, value: Sequence[float], size: int | None = None) -> list[float]:

@@ -159,8 +159,8 @@ def test_infeasible_samples_are_flagged_never_nan_elastic_reports_violation():
     i = int(torch.nonzero(bad)[0])
     grid = torch.linspace(-0.05, 0.05, 201, dtype=D)
     uu = torch.cartesian_prod(grid, grid)
-    best = float((res.a[i, 0] + uu @ res.b[i, 0]).max())
-    assert best < 0 and abs(float(res.barrier_violation[i, 0]) + best) < 1e-3 * abs(best) + 1e-9
+    best = float((res.a[i, 0] + uu @ res.b[i, 0]).detach().max())
+    assert best < 0 and abs(float(violation[i, 0]) + best) < 1e-3 * abs(best) + 1e-9
     with pytest.raises(InfeasibleQPError, match=r"infeasible for \d+ of \d+ samples \(indices \["):
         single_barrier_layer(mode="strict", **tight).solve(x)
 

@@ -45,7 +45,13 @@ from hdsc_torch.classk import ClassK
 from hdsc_torch.engines import TowerEvaluation
 from hdsc_torch.engines._symbolic.capture import CapturedModel, UnsupportedError, capture
 from hdsc_torch.engines._symbolic.codegen import generate, generate_views
-from hdsc_torch.engines._symbolic.derive import StepFamily, TowerDerivation, derive, parameter_symbols
+from hdsc_torch.engines._symbolic.derive import (
+    StepFamily,
+    TowerDerivation,
+    class_k_formula,
+    derive,
+    parameter_symbols,
+)
 from hdsc_torch.engines._symbolic.program import Program, functorch_active
 from hdsc_torch.engines.reference import ReferenceEngine
 
@@ -262,16 +268,7 @@ def _family(alpha: Any, i: int) -> StepFamily:
 def _family_key(fam: StepFamily) -> tuple:
     """A class-K family by what it computes: its gain names and its formula written out symbolically."""
     _, gains, _ = parameter_symbols([fam], "barrier")
-    s = se.Symbol("s")
-    try:
-        value = fam.formula(s, **gains[0])
-    except Exception as err:
-        raise UnsupportedError(
-            f"the class-K formula is not plain arithmetic ({type(err).__name__}: {err})"
-        ) from err
-    if not isinstance(value, se.Basic):
-        raise UnsupportedError(f"the class-K formula returned {type(value).__name__}, not an expression")
-    return fam.gain_names, str(value)
+    return fam.gain_names, str(class_k_formula(fam, se.Symbol("s"), gains[0]))
 
 
 def _config(system: Any) -> str | None:

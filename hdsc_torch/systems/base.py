@@ -37,12 +37,13 @@ names; :meth:`ControlAffineSDE.config` reads them back, so a system can be saved
 
 from __future__ import annotations
 
-import inspect
 from typing import Any, ClassVar
 
 import torch
 
-_REGISTRY: dict[str, type[ControlAffineSDE]] = {}
+from hdsc_torch._config import Registry, init_kwargs
+
+_SYSTEMS = Registry("system class")
 
 
 class ControlAffineSDE:
@@ -61,7 +62,7 @@ class ControlAffineSDE:
 
     def __init_subclass__(cls, **kwargs: Any) -> None:
         super().__init_subclass__(**kwargs)
-        _REGISTRY[cls.__name__] = cls
+        _SYSTEMS.register(cls)
 
     def __init__(self, *, u_lo: tuple[float, ...] | None = None, u_hi: tuple[float, ...] | None = None):
         for attr in ("state_dim", "control_dim", "noise_dim"):
@@ -149,29 +150,12 @@ class ControlAffineSDE:
 
         The keyword arguments are the constructor's, read back from the attributes of the same names.
         """
-        kwargs = {}
-        for pname, param in inspect.signature(type(self).__init__).parameters.items():
-            if pname == "self" or param.kind in (param.VAR_POSITIONAL, param.VAR_KEYWORD):
-                continue
-            if not hasattr(self, pname):
-                raise ValueError(
-                    f"{type(self).__name__}: constructor argument {pname!r} is not stored as an attribute; "
-                    "store it as self.{pname} so the system can be saved"
-                )
-            kwargs[pname] = _plain(getattr(self, pname))
+        kwargs = init_kwargs(self)
         return {"class": type(self).__name__, "kwargs": kwargs}
 
     def __repr__(self) -> str:
         kwargs = ", ".join(f"{k}={v!r}" for k, v in self.config()["kwargs"].items())
         return f"{type(self).__name__}({kwargs})"
-
-
-def _plain(value: Any) -> Any:
-    if isinstance(value, tuple | list):
-        return [_plain(v) for v in value]
-    if isinstance(value, torch.Tensor):
-        return value.tolist()
-    return value
 
 
 def _check_output(what: str, value: Any, shape: tuple[int, ...], dtype: torch.dtype) -> None:
@@ -185,11 +169,4 @@ def _check_output(what: str, value: Any, shape: tuple[int, ...], dtype: torch.dt
 
 def build_system(config: dict[str, Any]) -> ControlAffineSDE:
     """Rebuild a system from :meth:`ControlAffineSDE.config` output (no code is executed from the data)."""
-    name = config.get("class")
-    if name not in _REGISTRY:
-        raise ValueError(
-            f"unknown system class {name!r}; known: {sorted(_REGISTRY)} "
-            "(import the module that defines a user system before loading)"
-        )
-    kwargs = {k: tuple(v) if isinstance(v, list) else v for k, v in config.get("kwargs", {}).items()}
-    return _REGISTRY[name](**kwargs)
+    return _SYSTEMS.build(config)

@@ -162,7 +162,7 @@ def derive(
     for i, fam in enumerate(families):  # ψ_{i+1} = α_i(ψ_i) + w_i 𝓛_0ψ_i/ψ_i² − w_i q(ψ_i)/ψ_i³ (DESIGN 2.2)
         grad, L0, LG, q = gen.parts(current)
         record(grad, LG)
-        alpha = _formula(fam, current, gains[i])
+        alpha = class_k_formula(fam, current, gains[i])
         w, inv2 = weights[i], current ** (-2)
         value = alpha + w * L0 * inv2 - w * q * current ** (-3)
         if i == len(families) - 1:
@@ -172,7 +172,8 @@ def derive(
     raise AssertionError("unreachable")
 
 
-def _formula(fam: StepFamily, s: se.Basic, gains: dict[str, se.Symbol]) -> se.Basic:
+def class_k_formula(fam: StepFamily, s: se.Basic, gains: dict[str, se.Symbol]) -> se.Basic:
+    """α(s) of a class-K family as a symbolic expression (UnsupportedError unless it is plain arithmetic)."""
     try:
         value = fam.formula(s, **gains)
     except Exception as err:
