@@ -150,10 +150,8 @@ def test_infeasible_samples_are_flagged_never_nan_elastic_reports_violation():
     bad = ~res.feasible
     assert 0 < int(bad.sum()) < x.shape[0]
     assert bool(torch.isfinite(res.u).all()) and bool(torch.isfinite(res.delta).all())
-    assert (
-        float(res.barrier_violation[bad].detach().min()) > 0
-        and float(res.barrier_violation[~bad].detach().max()) < 1e-9
-    )
+    violation = res.barrier_violation.detach()
+    assert float(violation[bad].min()) > 0 and float(violation[~bad].max()) < 1e-9
     assert bool(((res.u >= -0.05 - 1e-12) & (res.u <= 0.05 + 1e-12)).all())  # the box always holds
     # the elastic solution breaks the row by the least amount the box allows: compare with a scan
     i = int(torch.nonzero(bad)[0])
