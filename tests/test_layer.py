@@ -171,10 +171,10 @@ def test_row_without_control_authority():
     x = torch.tensor([[0.0, 0.0, 0.5, 0.0], [0.0, 0.0, 0.5, 1.0]], dtype=D)
     u_ref = torch.tensor([[0.8, 0.2], [0.8, 0.2]], dtype=D)
     res = layer.solve(x, u_ref)
-    assert float(res.b[0].abs().max()) == 0.0 and float(res.a[0, 0]) > 0
+    assert float(res.b[0].detach().abs().max()) == 0.0 and float(res.a[0, 0].detach()) > 0
     assert bool(res.feasible.all())
     torch.testing.assert_close(res.u[0], u_ref[0], atol=1e-12, rtol=0)  # no authority, no constraint
-    assert float(res.b[1].abs().max()) > 0
+    assert float(res.b[1].detach().abs().max()) > 0
 
 
 def test_gradients_flow_to_x_u_ref_and_every_parameter():
@@ -202,7 +202,8 @@ def test_gradcheck_through_the_layer_with_an_active_barrier():
     i = int(torch.nonzero(inside)[0])
     xi, ui = x[i : i + 1].clone().requires_grad_(True), u_ref[i : i + 1].detach().clone().requires_grad_(True)
     res = layer.solve(xi, ui)
-    assert abs(float(res.a[0, 0] + (res.b[0, 0] * res.u[0]).sum())) < 1e-9 * max(1.0, abs(float(res.a[0, 0])))
+    a0 = float(res.a[0, 0].detach())
+    assert abs(float((res.a[0, 0] + (res.b[0, 0] * res.u[0]).sum()).detach())) < 1e-9 * max(1.0, abs(a0))
     assert torch.autograd.gradcheck(lambda x, u: layer(x, u), (xi, ui), eps=1e-6, atol=1e-6, rtol=1e-5)
 
 
