@@ -1,5 +1,7 @@
 """User-style systems for the tests, declared exactly as a user would (a few lines of plain torch)."""
 
+import math
+
 import torch
 
 from hdsc_torch.systems import ControlAffineSDE
@@ -46,3 +48,18 @@ class NoisySingleIntegrator2(ControlAffineSDE):
         row0 = torch.stack([0.2 + 0.1 * x[:, 1], torch.full_like(x[:, 0], 0.05)], dim=1)
         row1 = torch.stack([0.1 * x[:, 0], torch.full_like(x[:, 0], 0.3)], dim=1)
         return torch.stack([row0, row1], dim=1)
+
+
+def car_h(x):
+    """The paper's obstacle: centre (3, 2.5), radius 0.6."""
+    return (x[:, 0] - 3.0) ** 2 + (x[:, 1] - 2.5) ** 2 - 0.6**2
+
+
+def car_V(x):
+    """V_0 = ½ ‖(x, y) − (4, 4)‖²."""
+    return 0.5 * ((x[:, 0] - 4.0) ** 2 + (x[:, 1] - 4.0) ** 2)
+
+
+def pendulum_h(x):
+    """h = π² − θ₁²."""
+    return math.pi**2 - x[:, 0] ** 2

@@ -9,12 +9,11 @@ that b (often 1e−7 next to a ≈ 10) counts as much as a.
 
 from __future__ import annotations
 
-import math
 import warnings
 
 import pytest
 import torch
-from systems_for_tests import NoisySingleIntegrator2, OffSpanNoise3
+from systems_for_tests import NoisySingleIntegrator2, OffSpanNoise3, car_h, car_V, pendulum_h
 from torch import nn
 
 from hdsc_torch import BarrierTower, LyapunovTower
@@ -24,18 +23,6 @@ from hdsc_torch.systems import ChainOfIntegrators, ControlAffineSDE, ElasticTwoL
 
 D = torch.float64
 RTOL = 1e-10
-
-
-def car_h(x):
-    return (x[:, 0] - 3.0) ** 2 + (x[:, 1] - 2.5) ** 2 - 0.6**2
-
-
-def car_V(x):
-    return 0.5 * ((x[:, 0] - 4.0) ** 2 + (x[:, 1] - 4.0) ** 2)
-
-
-def pendulum_h(x):
-    return math.pi**2 - x[:, 0] ** 2
 
 
 def chain_h(x):

@@ -1,13 +1,11 @@
 """Barrier and Lyapunov towers (reference engine) against independent derivations."""
 
-import math
-
 import numpy as np
 import pytest
 import sympy as sp
 import torch
 from _sympy_towers import barrier_rows, lambdify, lyapunov_rows
-from systems_for_tests import NoisySingleIntegrator2, OffSpanNoise3
+from systems_for_tests import NoisySingleIntegrator2, OffSpanNoise3, car_h, car_V, pendulum_h
 from torch.func import functional_call
 
 from hdsc_torch import BarrierTower, LyapunovTower
@@ -18,18 +16,6 @@ D = torch.float64
 # Both engines are checked against the independent derivations; the fast one is also checked against the
 # reference engine in test_fast_engine.py.
 ENGINES = pytest.mark.parametrize("engine", ["reference", "fast"])
-
-
-def car_h(x):
-    return (x[:, 0] - 3.0) ** 2 + (x[:, 1] - 2.5) ** 2 - 0.6**2
-
-
-def car_V(x):
-    return 0.5 * ((x[:, 0] - 4.0) ** 2 + (x[:, 1] - 4.0) ** 2)
-
-
-def pendulum_h(x):
-    return math.pi**2 - x[:, 0] ** 2
 
 
 def assert_rows_close(ours, theirs, rtol=1e-9):
