@@ -39,7 +39,7 @@ from qpth.qp import QPFunction
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from hdsc_torch.qp import ENUMERATION_MAX_SETS, count_candidate_sets, solve
-from hdsc_torch.qp._testing import generic_qp, quadprog_reference, safety_qp
+from hdsc_torch.qp.testing import generic_qp, quadprog_reference, safety_qp
 
 
 def measure(

@@ -34,7 +34,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # runs from a chec
 
 from hdsc_torch import BarrierTower
 from hdsc_torch.classk import Cubic, Linear
-from hdsc_torch.engines.fast import _clear_cache
+from hdsc_torch.engines import clear_cache
 from hdsc_torch.systems import ChainOfIntegrators, ElasticTwoLink
 
 D = torch.float64
@@ -122,7 +122,7 @@ def rows_forward_backward(fn: Callable, x: torch.Tensor, params: list[torch.Tens
 
 def setup(make: Callable[[], BarrierTower], x: torch.Tensor) -> tuple[BarrierTower, dict[str, float], int]:
     """A fresh fast tower after clearing the cache: its first call's set-up seconds and the op count."""
-    _clear_cache()
+    clear_cache()
     tower = make()
     tower.evaluate(x[:1])
     engine = tower._engine

@@ -1,10 +1,12 @@
-# The paper's two-link pendulum with elastic actuators (DESIGN 2.7), r_b = r_l = 4: swing (θ1, θ2) from
+# The paper's two-link pendulum with elastic actuators (paper §VI), r_b = r_l = 4: swing (θ1, θ2) from
 # (−π/2, 0) to (π/2, 0) at rest while h = π² − θ1² > 0. The constants are not published: J1 = 1.0,
 # J2 = 0.5 (J1 > J2), Jm = 0.1, k = 100, xi = 1 (as in a public reproduction of Nguyen & Sreenath 2016),
 # sigma = 0.05 (the paper's). d = 1000 and Q = I as in the paper; the torque bounds are ours.
 # With d = 1000 the Lyapunov row is inactive at rest (c = 1000, |e| ≈ 3e-15 with unit weights): with
-# u_ref = 0 the QP returns u ≈ 0 there (DESIGN 2.4); learning d and the weights is a later milestone.
-# A 60 s rollout is 6,000 steps of two r = 4 towers: use the fast tower engine (the default once it lands).
+# u_ref = 0 the QP returns u ≈ 0 and the pendulum stays at rest, safe and short of its goal
+# (docs/closed_loop.md §5: from rest no d or decay makes the tower ask for progress). 60 s are 6,000
+# control periods, each integrated in 4 RK4 sub-steps (ElasticTwoLink.max_step(): explicit Euler at
+# 0.01 s diverges on the spring-motor modes).
 layer:
   system:
     class: ElasticTwoLink
@@ -26,9 +28,15 @@ layer:
   u_hi: [50.0, 50.0]
   backend: exact
   mode: elastic
+task:  # swung up and nearly at rest: ‖(θ1, θ2) − (π/2, 0)‖ ≤ 0.1 rad, ‖(θ̇1, θ̇2)‖ ≤ 0.2 rad/s
+  target: [1.5707963267948966, 0.0]
+  dims: [0, 1]
+  tolerance: 0.1
+  rate_dims: [4, 5]
+  rate_tolerance: 0.2
 simulation:
   x0: [-1.5707963267948966, 0.0, -1.5707963267948966, 0.0, 0.0, 0.0, 0.0, 0.0]
   T: 60.0
   dt: 0.01
-  trajectories: 40
+  trajectories: 1000
   seed: 0

@@ -4,7 +4,7 @@ Data flows one way: system (f, G, Σ) → towers (ψ_i, χ_i) → QP rows → sa
 """
 
 from hdsc_torch import classk, functions, qp, systems
-from hdsc_torch.ito import generator
+from hdsc_torch.ito import infinitesimal_generator
 from hdsc_torch.layer import InfeasibleQPError, SafetyLayer, SafetyResult, load_safety_layer
 from hdsc_torch.towers import BarrierTower, LyapunovTower
 
@@ -16,7 +16,7 @@ __all__ = [
     "SafetyResult",
     "classk",
     "functions",
-    "generator",
+    "infinitesimal_generator",
     "load_safety_layer",
     "qp",
     "systems",

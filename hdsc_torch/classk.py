@@ -1,16 +1,16 @@
 """Class-K functions α: [0, ∞) → [0, ∞), α(0) = 0, strictly increasing, with learnable positive gains.
 
-Each family is a small ``nn.Module``. Its gains are stored as logarithms (``log_k``, …) so that gradient
-descent keeps them positive by construction; :meth:`ClassK.gains` returns the positive values. The formula
-is written once, in :meth:`ClassK.formula`, with arithmetic only, so the same code evaluates torch tensors
+Each family is a small `nn.Module`. Its gains are stored as logarithms (`log_k`, …) so that gradient
+descent keeps them positive by construction; `ClassK.gains` returns the positive values. The formula
+is written once, in `ClassK.formula`, with arithmetic only, so the same code evaluates torch tensors
 and the symbolic expressions of the fast tower engine.
 
 | family        | α(s)          | gains  |
 |---------------|---------------|--------|
-| ``Linear``    | k s           | k > 0  |
-| ``Cubic``     | k s + c s³    | k, c > 0 |
+| `Linear`    | k s           | k > 0  |
+| `Cubic`     | k s + c s³    | k, c > 0 |
 
-The towers also accept a float k for ``Linear(k)``.
+The towers also accept a float k for `Linear(k)`.
 """
 
 from __future__ import annotations
@@ -21,19 +21,16 @@ from typing import Any, ClassVar
 import torch
 from torch import nn
 
-from hdsc_torch._config import Registry
+from hdsc_torch._config import Described, Registry
 
 _FAMILIES = Registry("class-K family")
 
 
-class ClassK(nn.Module):
-    """Base of class-K families: positive gains ``gain_names``, an arithmetic ``formula``."""
+class ClassK(Described, nn.Module):
+    """Base of class-K families: positive gains `gain_names`, an arithmetic `formula`."""
 
     gain_names: ClassVar[tuple[str, ...]] = ()
-
-    def __init_subclass__(cls, **kwargs: Any) -> None:
-        super().__init_subclass__(**kwargs)
-        _FAMILIES.register(cls)
+    _registry = _FAMILIES
 
     def __init__(self, dtype: torch.dtype = torch.float64, **gains: float):
         super().__init__()
@@ -50,7 +47,7 @@ class ClassK(nn.Module):
         self._check_class_k()
 
     def gains(self) -> dict[str, torch.Tensor]:
-        """The positive gains, ``{name: exp(log_name)}``."""
+        """The positive gains, `{name: exp(log_name)}`."""
         return {name: getattr(self, f"log_{name}").exp() for name in self.gain_names}
 
     @staticmethod
@@ -109,7 +106,7 @@ class Cubic(ClassK):
 
 
 def as_class_k(value: ClassK | float | int | torch.Tensor, name: str, dtype: torch.dtype) -> ClassK:
-    """A class-K module from a module or a float gain k (meaning ``Linear(k)``)."""
+    """A class-K module from a module or a float gain k (meaning `Linear(k)`)."""
     if isinstance(value, ClassK):
         return value.to(dtype)
     if isinstance(value, bool) or not isinstance(value, float | int | torch.Tensor):
@@ -121,5 +118,5 @@ def as_class_k(value: ClassK | float | int | torch.Tensor, name: str, dtype: tor
 
 
 def build_class_k(config: dict[str, Any], dtype: torch.dtype = torch.float64) -> ClassK:
-    """Rebuild a class-K module from :meth:`ClassK.config` output."""
+    """Rebuild a class-K module from `ClassK.config` output."""
     return _FAMILIES.build(config, dtype=dtype)

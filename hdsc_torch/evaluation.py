@@ -1,13 +1,21 @@
-"""Safety statistics: violation rates with exact (Clopper–Pearson) confidence intervals.
+"""Closed-loop statistics: safety and task figures with exact (Clopper–Pearson) confidence intervals.
 
 A safety claim is a statistic: k violations in N independent trajectories bound the violation rate by
 the Clopper–Pearson interval, the set of rates p for which k is not in either α/2 tail of Binomial(N, p).
-Zero violations in 20 runs only bound the rate by about 15 % (95 %); use N ≥ 10³ for rates.
+Zero violations in 20 runs only bound the rate by about 15 % (95 %); use N ≥ 10³ for rates. The same
+holds for the goal-reached rate, which is reported next to every safety figure (`closed_loop_metrics`).
 """
 
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING, Any
+
+import torch
+
+if TYPE_CHECKING:
+    from hdsc_torch.sim import Rollout
+    from hdsc_torch.task import Goal
 
 
 def _binomial_cdf(k: int, n: int, p: float) -> float:
@@ -48,3 +56,74 @@ def clopper_pearson(k: int, n: int, confidence: float = 0.95) -> tuple[float, fl
     lower = 0.0 if k == 0 else _bisect(lambda p: _binomial_cdf(k - 1, n, p), 1 - alpha / 2)
     upper = 1.0 if k == n else _bisect(lambda p: _binomial_cdf(k, n, p), alpha / 2)
     return lower, upper
+
+
+def rate(k: int, n: int) -> dict[str, Any]:
+    """`{count, rate, ci95}` of k events in n trials (Clopper–Pearson 95 %)."""
+    return {"count": k, "rate": k / n, "ci95": list(clopper_pearson(k, n))}
+
+
+def closed_loop_metrics(rollout: Rollout, goal: Goal | None = None) -> dict[str, Any]:
+    """Safety and task figures of a rollout, side by side (plain data, JSON-ready).
+
+    Per trajectory (N of them): violation (some h_j ≤ 0 at a period end), divergence, the Brownian-bridge
+    crossing probability, goal reached (at some period end, `Goal.reached`), the first time it is reached,
+    the final distance, ∫‖u‖² dt and min over time of each h_j. Rates of events over trajectories come
+    with 95 % Clopper–Pearson intervals. Per period, over the periods a trajectory is still running: the
+    rates of recovery, infeasible, certified and off-Lyapunov-domain steps (when the controller returned
+    `SafetyResult`s).
+    """
+    N = rollout.x.shape[1]
+    if N < 1:
+        raise ValueError("rollout must hold at least one trajectory, got 0")
+    violations = int(rollout.violated.sum())
+    metrics: dict[str, Any] = {
+        "trajectories": N,
+        "periods": int(rollout.u.shape[0]),
+        "dt": rollout.dt,
+        "T": float(rollout.t[-1]),
+        "integrator": {"method": rollout.integrator.method, "substeps": rollout.integrator.substeps},
+        "violations": rate(violations, N),
+        "bridge_corrected_violation_rate": float(rollout.bridge_probability.mean()),
+        "diverged": int(rollout.diverged.sum()),
+    }
+    if rollout.h.shape[2]:
+        min_h = rollout.h.min(dim=0).values  # (N, K)
+        metrics["min_h"] = {"worst": min_h.min(dim=0).values.tolist(), "mean": min_h.mean(dim=0).tolist()}
+    if goal is not None:
+        reached = goal.reached(rollout.x)  # (S + 1, N)
+        ever = reached.any(dim=0)
+        first = torch.where(ever, reached.to(torch.int8).argmax(dim=0), -1)
+        times = rollout.t[first[ever]]
+        final = goal.distance(rollout.x[-1])
+        metrics["goal_reached"] = rate(int(ever.sum()), N)
+        metrics["time_to_goal"] = _stats(times)
+        metrics["final_distance"] = _stats(final)
+        metrics["reached_and_safe"] = rate(int((ever & ~rollout.violated).sum()), N)
+    effort = (rollout.u**2).sum(dim=2).sum(dim=0) * rollout.dt  # (N,) ∫‖u‖² dt
+    metrics["control_effort"] = _stats(effort)
+    running = int(rollout.alive.sum())
+    if rollout.flags and running:
+        f = rollout.flags
+        metrics["step_rates"] = {
+            "periods_running": running,
+            "recovery": int(f["recovery"].sum()) / running,
+            "infeasible": int((~f["feasible"] & rollout.alive).sum()) / running,
+            "certified": int(f["certified"].sum()) / running,
+            "off_lyapunov_domain": int((~f["lyapunov_in_domain"] & rollout.alive).sum()) / running,
+        }
+    return metrics
+
+
+def _stats(values: torch.Tensor) -> dict[str, float | None]:
+    """mean, σ, min, median, max of a 1-D tensor (None where empty)."""
+    if values.numel() == 0:
+        return {"mean": None, "std": None, "min": None, "median": None, "max": None}
+    v = values.double()
+    return {
+        "mean": float(v.mean()),
+        "std": float(v.std()) if v.numel() > 1 else 0.0,
+        "min": float(v.min()),
+        "median": float(v.median()),
+        "max": float(v.max()),
+    }

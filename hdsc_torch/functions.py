@@ -2,16 +2,16 @@
 
 A tower accepts any callable h or V_0: (B, n) → (B,). To save a safety layer to a file and load it
 elsewhere without executing code from that file, the functions must be described by data: the modules
-here are, and a user adds one by subclassing :class:`StateFunction` (its constructor keyword arguments
+here are, and a user adds one by subclassing `StateFunction` (its constructor keyword arguments
 stored as attributes of the same names, as for systems).
 
 | function             | value                                   | use                                  |
 |----------------------|-----------------------------------------|--------------------------------------|
-| ``Ball(..., safe="outside")`` | ‖x_I − c‖² − r²                | a circular obstacle (DESIGN 2.6.1)   |
-| ``Ball(..., safe="inside")``  | r² − ‖x_I − c‖²                | stay in a ball, e.g. h = π² − θ₁²    |
-| ``QuadraticLyapunov``         | w ‖x_I − g‖²                   | V_0 of a goal g (w = ½ in the paper) |
+| `Ball(..., safe="outside")` | ‖x_I − c‖² − r²                | a circular obstacle (theory §9.1)     |
+| `Ball(..., safe="inside")`  | r² − ‖x_I − c‖²                | stay in a ball, e.g. h = π² − θ₁²    |
+| `QuadraticLyapunov`         | w ‖x_I − g‖²                   | V_0 of a goal g (w = ½ in the paper) |
 
-x_I are the state components with indices ``dims``.
+x_I are the state components with indices `dims`.
 """
 
 from __future__ import annotations
@@ -22,24 +22,19 @@ from typing import Any, Literal
 import torch
 from torch import nn
 
-from hdsc_torch._config import Registry, init_kwargs
+from hdsc_torch._config import Described, Registry
 
 _FUNCTIONS = Registry("state function")
 
 
-class StateFunction(nn.Module):
-    """A scalar function of the state, (B, n) → (B,), with a plain-data :meth:`config`."""
+class StateFunction(Described, nn.Module):
+    """A scalar function of the state, (B, n) → (B,), with a plain-data `config`."""
 
-    def __init_subclass__(cls, **kwargs: Any) -> None:
-        super().__init_subclass__(**kwargs)
-        _FUNCTIONS.register(cls)
-
-    def config(self) -> dict[str, Any]:
-        return {"class": type(self).__name__, "kwargs": init_kwargs(self)}
+    _registry = _FUNCTIONS
 
 
 def build_function(config: dict[str, Any]) -> StateFunction:
-    """Rebuild a :class:`StateFunction` from its :meth:`StateFunction.config`."""
+    """Rebuild a `StateFunction` from its `StateFunction.config`."""
     return _FUNCTIONS.build(config)
 
 

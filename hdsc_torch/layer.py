@@ -1,6 +1,7 @@
-"""The safety layer: barrier and Lyapunov towers feeding one differentiable QP (DESIGN section 2.5).
+"""The safety layer: barrier and Lyapunov towers feeding one differentiable QP (`docs/theory.md` §5–6).
 
-For a state x and a reference control u_ref (zero by default: the paper's problem), the layer returns
+For a state x and a reference control u_ref (zero by default: the paper's problem, eq. (15)), the layer
+returns
 
     u*(x) = argmin_{u, δ}  ½ (u − u_ref)ᵀ Q (u − u_ref) + ½ p δ²
             s.t.           a_k(x) + b_k(x)ᵀ u ≥ 0        k = 1 … K   (hard: one row per barrier tower)
@@ -10,45 +11,81 @@ For a state x and a reference control u_ref (zero by default: the paper's proble
 differentiable with respect to x, u_ref and every learnable parameter of the towers. With u_ref from
 another model (a policy network) the layer is a safety filter.
 
-**Infeasibility.** When the hard rows and the box cannot hold together, no QP has a meaningful answer. The
-layer reports it per sample (``feasible = False``, never NaN) and, by ``mode``:
+**Each row where its tower holds** (`docs/theory.md` §6). A tower's row means something only inside the
+tower's domain (all its levels > 0). Per sample:
 
-* ``"elastic"`` (default): those samples are solved again with every barrier row softened by its own
-  slack s_k, ``(a_k + b_kᵀu)/‖(a_k, b_k)‖ + s_k ≥ 0``, penalised by ``½ ρ Σ s_k²`` with
-  ρ = ``elastic_weight`` × max diag Q (large);
-  the returned ``barrier_violation`` (B, K) = max(0, −(a_k + b_kᵀu)) says by how much each row is broken
-  and is what training penalises. A sample with ``feasible = False`` is never a safe control.
-* ``"strict"``: raise :class:`InfeasibleQPError` naming the sample indices.
+* a barrier tower in its domain always contributes its hard row, whatever the other towers do;
+* a barrier tower out of its domain (h > 0 but some ψ_i ≤ 0: physically safe, certificate lost) puts the
+  sample in **recovery**: the QP's target becomes the control in the box that raises ψ_{r_b−1} of the broken
+  tower(s) fastest, the hard rows of the towers still in their domain stay, the Lyapunov row is dropped.
+  Only ψ_{r_b−1} has a rate that depends on u (relative degree), and b = (γ/ψ²) ∇ψ_{r_b−1}·G points along
+  that rate's gradient whatever the signs of the levels below, so raising it pushes the chain of levels
+  back toward its domain. The step is flagged and never counted as certified;
+* the Lyapunov tower out of its domain (some χ_i ≤ 0) loses only its own row; by `lyapunov_fallback` the
+  target becomes the control that raises χ_{r_l−1} fastest (`"recover"`, the default: it turns a car that
+  heads away from the goal back toward it) or u_ref (`"reference"`, for a policy that drives the task).
+
+**Infeasibility.** When the hard rows and the box cannot hold together, no QP has a meaningful answer. The
+layer reports it per sample (`feasible = False`, never NaN) and, by `mode`:
+
+* `"elastic"` (default): those samples are solved again with every barrier row softened by its own
+  slack s_k, `(a_k + b_kᵀu)/‖(a_k, b_k)‖ + s_k ≥ 0`, penalised by `½ ρ Σ s_k²` with
+  ρ = `elastic_weight` × max diag Q (large); the returned `barrier_violation` (B, K) =
+  max(0, −(a_k + b_kᵀu)) says by how much each row is broken and is what training penalises;
+* `"strict"`: raise `InfeasibleQPError` naming the sample indices.
+
+`solve` and `forward` never raise on a finite state of the right shape in the elastic mode: being out of
+a domain, recovering and being infeasible are per-sample flags of `SafetyResult`.
 """
 
 from __future__ import annotations
 
 import math
 import os
-import tempfile
 from collections.abc import Sequence
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any, Literal
 
 import torch
 from torch import nn
 
 from hdsc_torch import qp
+from hdsc_torch._config import check_keys, check_option
+from hdsc_torch._io import write_atomic
 from hdsc_torch.systems.base import ControlAffineSDE, build_system
 from hdsc_torch.towers import BarrierTower, LyapunovTower, build_tower
 
+Mode = Literal["elastic", "strict"]
+LyapunovFallback = Literal["recover", "reference"]
+
 FILE_FORMAT = "hdsc_torch.SafetyLayer"
-#: The δ weight p s² (in the scaled variable δ̂, see ``_solve_qp``) is capped at this multiple of the largest
-#: control weight. Past it the QP is lexicographic in effect (minimise δ first) and the active-set solver's
-#: tolerances are exhausted: measured, the exact backend (and quadprog) lose the solution at a ratio of 2e11
-#: but not at 1e8, where the control differs from the uncapped optimum by the fraction 1e−8 of the trade-off.
-_MAX_WEIGHT_RATIO = 1e8
 FILE_VERSION = 1
+#: The δ weight p s² (in the scaled variable δ̂, see `_lyapunov_row`) is capped at this multiple of the largest
+#: control weight. Past it the QP is lexicographic in effect (minimise δ first), the multipliers grow with the
+#: weight, and the active-set tolerance, which has a term 1000ε‖λ‖₁ (`hdsc_torch.qp._rowspace`), loosens every
+#: row with them, the hard barrier rows included. Measured on 20,000 random car states (the single-obstacle
+#: config): worst normalised barrier-row violation 9.6e−8 with a cap of 1e8, 1.5e−9 with 1e6, 5e−11 with 1e4.
+#: Where the cap binds (‖(e, c)‖ ≳ 30 with p = 1000, near the edge of the Lyapunov domain, where υ/χ → ∞)
+#: the slack costs at least a million times the largest control weight.
+_MAX_WEIGHT_RATIO = 1e6
+#: A component of a recovery direction counts as zero below this fraction of the direction's norm: that
+#: control has no authority over the broken level, and keeps its reference value.
+_AUTHORITY_TOL = 1e-9
+_OPTIONS = (
+    "Q",
+    "p",
+    "u_lo",
+    "u_hi",
+    "backend",
+    "mode",
+    "elastic_weight",
+    "lyapunov_fallback",
+    "recovery_step",
+)
 
 
 class InfeasibleQPError(ValueError):
-    """The hard barrier rows and the control box cannot hold together (``mode="strict"``)."""
+    """The hard barrier rows and the control box cannot hold together (`mode="strict"`)."""
 
     def __init__(self, indices: list[int], total: int):
         self.indices = indices
@@ -60,27 +97,52 @@ class InfeasibleQPError(ValueError):
 
 @dataclass
 class SafetyResult:
-    """One solve of the safety layer for B states, K barriers, m controls.
+    """One solve of the safety layer for B states, K barrier towers, m controls.
 
     Attributes:
-        u: (B, m) the control (the elastic solution where ``feasible`` is False, in ``mode="elastic"``).
-        delta: (B,) the Lyapunov slack δ (zeros without a Lyapunov tower).
-        feasible: (B,) bool, True where the hard problem has a solution and the state is in every tower's
-            domain (all levels > 0).
-        in_domain: (B,) bool, True where all tower levels are > 0 (their rows are meaningful).
-        barrier_violation: (B, K) max(0, −(a_k + b_kᵀu)); zero on feasible samples up to solver tolerance.
+        u: (B, m) the control, always finite and within the box.
+        delta: (B,) the Lyapunov slack δ (zeros where the Lyapunov row is not in the QP).
+        feasible: (B,) bool, False where the hard rows in the QP and the box cannot hold together (`u` is
+            then the elastic solution).
+        certified: (B,) bool, True where every barrier tower is in its domain and the QP is feasible: `u`
+            satisfies every barrier row (to solver tolerance). Never True on a recovery step.
+        recovery: (B,) bool, True where some barrier tower is out of its domain: `u` is the recovery control.
+        barrier_in_domain: (B, K) bool, tower k's levels ψ_0 … ψ_{r_b−1} are all > 0 (and finite).
+        lyapunov_in_domain: (B,) bool, the Lyapunov levels χ_1 … χ_{r_l−1} are all > 0 (True without one).
+        barrier_violation: (B, K) max(0, −(a_k + b_kᵀu)) where tower k is in its domain, else 0.
         a: (B, K), b: (B, K, m) the barrier rows; c: (B,), e: (B, m) the Lyapunov row (None without one).
+            As evaluated: meaningful only where the tower is in its domain.
     """
 
     u: torch.Tensor
     delta: torch.Tensor
     feasible: torch.Tensor
-    in_domain: torch.Tensor
+    certified: torch.Tensor
+    recovery: torch.Tensor
+    barrier_in_domain: torch.Tensor
+    lyapunov_in_domain: torch.Tensor
     barrier_violation: torch.Tensor
     a: torch.Tensor
     b: torch.Tensor
     c: torch.Tensor | None
     e: torch.Tensor | None
+
+    @property
+    def in_domain(self) -> torch.Tensor:
+        """(B,) bool: every tower, barrier and Lyapunov, is in its domain."""
+        return self.barrier_in_domain.all(dim=1) & self.lyapunov_in_domain
+
+
+@dataclass
+class _Rows:
+    """The towers' rows at a batch of states, with each tower's domain mask (float64)."""
+
+    a: torch.Tensor  # (B, K)
+    b: torch.Tensor  # (B, K, m)
+    in_domain: torch.Tensor  # (B, K)
+    c: torch.Tensor | None  # (B,)
+    e: torch.Tensor | None  # (B, m)
+    lyapunov_in_domain: torch.Tensor  # (B,)
 
 
 class SafetyLayer(nn.Module):
@@ -88,16 +150,20 @@ class SafetyLayer(nn.Module):
 
     Args:
         system: the control-affine SDE all towers share.
-        barriers: one :class:`BarrierTower` per safe set (the safe set is their intersection).
-        lyapunov: a :class:`LyapunovTower` or None.
+        barriers: one `BarrierTower` per safe set (the safe set is their intersection).
+        lyapunov: a `LyapunovTower` or None.
         Q: (m, m) positive-definite control weight, or (m,) its diagonal.
         p: weight of the Lyapunov slack δ (> 0).
-        u_lo, u_hi: (m,) control bounds; ``None`` takes the system's (``system.u_lo``/``u_hi``), and an
+        u_lo, u_hi: (m,) control bounds; `None` takes the system's (`system.u_lo`/`u_hi`), and an
             unbounded direction may be given as ±inf.
-        backend: the QP backend, ``"exact"`` (default) or ``"qpth"`` (see :mod:`hdsc_torch.qp`).
-        mode: ``"elastic"`` (default) or ``"strict"`` (see the module docstring).
+        backend: the QP backend, `"exact"` (default) or `"qpth"` (see `hdsc_torch.qp`).
+        mode: `"elastic"` (default) or `"strict"` (see the module docstring).
         elastic_weight: the penalty on (row-normalised) barrier slacks in the elastic re-solve, relative
             to the largest entry of Q's diagonal.
+        lyapunov_fallback: the target where the Lyapunov tower is out of its domain: `"recover"` (the
+            control that raises χ_{r_l−1} fastest) or `"reference"` (u_ref).
+        recovery_step: how far (in control units) a recovery moves a control component whose bound in the
+            direction of ascent is infinite; bounded components go to their bound.
     """
 
     def __init__(
@@ -110,9 +176,11 @@ class SafetyLayer(nn.Module):
         u_lo: Sequence[float] | None = None,
         u_hi: Sequence[float] | None = None,
         *,
-        backend: Literal["exact", "qpth"] = "exact",
-        mode: Literal["elastic", "strict"] = "elastic",
+        backend: qp.Backend = "exact",
+        mode: Mode = "elastic",
         elastic_weight: float = 1e4,
+        lyapunov_fallback: LyapunovFallback = "recover",
+        recovery_step: float = 1.0,
     ):
         super().__init__()
         if not isinstance(system, ControlAffineSDE):
@@ -122,177 +190,273 @@ class SafetyLayer(nn.Module):
             if not isinstance(tower, BarrierTower):
                 raise ValueError(f"barriers[{i}] must be a BarrierTower, got {type(tower).__name__}")
             if tower.system is not system:
-                raise ValueError(f"barriers[{i}] was built for another system object than `system`")
+                raise ValueError(f"barriers[{i}] must be built for `system`, got a tower of another system")
         if lyapunov is not None:
             if not isinstance(lyapunov, LyapunovTower):
                 raise ValueError(f"lyapunov must be a LyapunovTower or None, got {type(lyapunov).__name__}")
             if lyapunov.system is not system:
-                raise ValueError("lyapunov was built for another system object than `system`")
+                raise ValueError("lyapunov must be built for `system`, got a tower of another system")
         if not barriers and lyapunov is None:
-            raise ValueError("a SafetyLayer needs at least one barrier tower or a Lyapunov tower")
-        if backend not in ("exact", "qpth"):
-            raise ValueError(f"backend must be 'exact' or 'qpth', got {backend!r}")
-        if mode not in ("elastic", "strict"):
-            raise ValueError(f"mode must be 'elastic' or 'strict', got {mode!r}")
-        if not (math.isfinite(p) and p > 0):
-            raise ValueError(f"p must be a finite float > 0, got {p}")
-        if not (math.isfinite(elastic_weight) and elastic_weight > 0):
-            raise ValueError(f"elastic_weight must be a finite float > 0, got {elastic_weight}")
+            raise ValueError("barriers and lyapunov must give at least one tower, got none")
+        check_option("backend", backend, qp.Backend)
+        check_option("mode", mode, Mode)
+        check_option("lyapunov_fallback", lyapunov_fallback, LyapunovFallback)
+        for name, value in (("p", p), ("elastic_weight", elastic_weight), ("recovery_step", recovery_step)):
+            if (
+                isinstance(value, bool)
+                or not isinstance(value, float | int)
+                or not (math.isfinite(value) and value > 0)
+            ):
+                raise ValueError(f"{name} must be a finite float > 0, got {value!r}")
         m = system.control_dim
         self.system = system
         self.barriers = nn.ModuleList(barriers)
         self.lyapunov = lyapunov
         self.register_buffer("Q", _control_weight(Q, m))
         self.p = float(p)
-        lo = system.u_lo if u_lo is None else u_lo
-        hi = system.u_hi if u_hi is None else u_hi
-        self.register_buffer("u_lo", _bound("u_lo", lo, m, -math.inf))
-        self.register_buffer("u_hi", _bound("u_hi", hi, m, math.inf))
+        self.register_buffer("u_lo", _bound("u_lo", system.u_lo if u_lo is None else u_lo, m, -math.inf))
+        self.register_buffer("u_hi", _bound("u_hi", system.u_hi if u_hi is None else u_hi, m, math.inf))
         if bool((self.u_lo >= self.u_hi).any()):
             raise ValueError(f"u_lo must be < u_hi, got u_lo={self.u_lo.tolist()}, u_hi={self.u_hi.tolist()}")
         self.backend = backend
         self.mode = mode
         self.elastic_weight = float(elastic_weight)
+        self.lyapunov_fallback = lyapunov_fallback
+        self.recovery_step = float(recovery_step)
 
     # -- the control --------------------------------------------------------------------------------
     def forward(self, x: torch.Tensor, u_ref: torch.Tensor | None = None) -> torch.Tensor:
-        """The safe control u (B, m) at states ``x`` (B, n), in the dtype of ``u_ref`` (or of ``x``)."""
+        """The safe control u (B, m) at states `x` (B, n), in the dtype of `u_ref` (or of `x`)."""
         return self.solve(x, u_ref).u
 
-    def solve(
-        self, x: torch.Tensor, u_ref: torch.Tensor | None = None, *, validate: bool = True
-    ) -> SafetyResult:
-        """Solve the safety QP at ``x`` (B, n) with reference ``u_ref`` (B, m) or None (= 0).
+    def solve(self, x: torch.Tensor, u_ref: torch.Tensor | None = None) -> SafetyResult:
+        """Solve the safety QP at `x` (B, n) with reference `u_ref` (B, m) or None (= 0).
 
-        With ``validate=False`` states outside a tower's domain are reported (``in_domain``) instead of
-        raising; their rows are dropped (u = the box-projected u_ref, ``feasible`` False).
+        `x` and `u_ref` are checked once (shape, finiteness); the towers then run on the checked states.
         """
-        self.system.check_state(x)
         out_dtype = x.dtype if u_ref is None else u_ref.dtype
-        B, m = x.shape[0], self.system.control_dim
-        dtype = torch.float64
-        if u_ref is None:
-            u_ref = x.new_zeros(B, m, dtype=dtype)
-        elif u_ref.shape != (B, m):
-            raise ValueError(f"u_ref must have shape {(B, m)}, got {tuple(u_ref.shape)}")
-        elif not bool(torch.isfinite(u_ref).all()):
-            raise ValueError("u_ref contains NaN or Inf")
-        u_ref = u_ref.to(dtype)
-
-        in_domain = torch.ones(B, dtype=torch.bool, device=x.device)
-        a_rows, b_rows = [], []
-        for tower in self.barriers:
-            ev = tower.evaluate(x, validate=validate)
-            in_domain &= (ev.levels > 0).all(dim=1)
-            a_rows.append(ev.a.to(dtype))
-            b_rows.append(ev.b.to(dtype))
-        a = torch.stack(a_rows, dim=1) if a_rows else x.new_zeros(B, 0, dtype=dtype)
-        b = torch.stack(b_rows, dim=1) if b_rows else x.new_zeros(B, 0, m, dtype=dtype)
-        c = e = None
-        if self.lyapunov is not None:
-            ev = self.lyapunov.evaluate(x, validate=validate)
-            in_domain &= (ev.levels > 0).all(dim=1)
-            c, e = ev.a.to(dtype), ev.b.to(dtype)
-        if not bool(in_domain.all()):  # rows there are meaningless: replace them by harmless ones
-            keep = in_domain[:, None]
-            a, b = torch.where(keep, a, 1.0), torch.where(keep[:, :, None], b, 0.0)
-            if c is not None:
-                c, e = torch.where(in_domain, c, 1.0), torch.where(keep, e, 0.0)
-
-        u, delta, feasible = self._solve_qp(a, b, c, e, u_ref, soft=False)
-        feasible = feasible & in_domain
-        bad = ~feasible & in_domain
+        u_ref = self._check_inputs(x, u_ref)
+        rows = self._rows(x)
+        recovery = ~rows.in_domain.all(dim=1)
+        target = self._target(rows, recovery, u_ref)
+        lyapunov_on = rows.lyapunov_in_domain & ~recovery
+        u, delta, feasible = self._solve_qp(rows, lyapunov_on, target, soft=False)
+        bad = ~feasible
         if bool(bad.any()):
             idx = torch.nonzero(bad).flatten()
             if self.mode == "strict":
-                raise InfeasibleQPError(idx.tolist(), B)
-            c_i = None if c is None else c[idx]
-            e_i = None if e is None else e[idx]
-            u_el, d_el, ok = self._solve_qp(a[idx], b[idx], c_i, e_i, u_ref[idx], soft=True)
+                raise InfeasibleQPError(idx.tolist(), x.shape[0])
+            u_el, delta_el, ok = self._solve_qp(_take(rows, idx), lyapunov_on[idx], target[idx], soft=True)
             # the elastic problem is feasible by construction; should the solver still fail, the control
             # at least respects the actuator bounds (the sample stays flagged infeasible)
-            u_el = torch.where(ok[:, None], u_el, torch.maximum(torch.minimum(u_el, self.u_hi), self.u_lo))
+            u_el = torch.where(ok[:, None], u_el, self._clip(u_el))
             u = u.index_put((idx,), u_el)
-            delta = delta.index_put((idx,), d_el)
-        violation = torch.relu(-(a + torch.einsum("bkm,bm->bk", b, u)))
-        violation = torch.where(in_domain[:, None], violation, torch.zeros_like(violation))
-        return SafetyResult(u.to(out_dtype), delta, feasible, in_domain, violation, a, b, c, e)
+            delta = delta.index_put((idx,), delta_el)
+        violation = torch.relu(-(rows.a + torch.einsum("bkm,bm->bk", rows.b, u)))
+        violation = torch.where(rows.in_domain, violation, torch.zeros_like(violation))
+        return SafetyResult(
+            u=u.to(out_dtype),
+            delta=delta,
+            feasible=feasible,
+            certified=feasible & ~recovery,
+            recovery=recovery,
+            barrier_in_domain=rows.in_domain,
+            lyapunov_in_domain=rows.lyapunov_in_domain,
+            barrier_violation=violation,
+            a=rows.a,
+            b=rows.b,
+            c=rows.c,
+            e=rows.e,
+        )
 
-    def _solve_qp(self, a, b, c, e, u_ref, soft: bool):
-        """Assemble ``min ½zᵀHz + qᵀz s.t. Gz ≤ h`` with z = (u, [δ], [s_1 … s_K]) and solve it."""
-        B, K, m = b.shape
-        dtype, device = u_ref.dtype, u_ref.device
-        n_delta = 1 if c is not None else 0
+    def check_domain(self, x: torch.Tensor) -> None:
+        """Raise ValueError unless every state of `x` lies in every tower's domain (naming tower and level).
+
+        The paper's guarantee needs x(t₀) ∈ ∩C_i; a rollout's initial states are checked with this.
+        """
+        towers = [*(("barriers", i, t) for i, t in enumerate(self.barriers))]
+        if self.lyapunov is not None:
+            towers.append(("lyapunov", None, self.lyapunov))
+        for name, i, tower in towers:
+            try:
+                tower.evaluate(x)
+            except ValueError as err:
+                label = name if i is None else f"{name}[{i}]"
+                raise ValueError(f"{label}: {err}") from None
+
+    def _check_inputs(self, x: torch.Tensor, u_ref: torch.Tensor | None) -> torch.Tensor:
+        """Check x and u_ref with one host synchronisation; return u_ref in float64 (zeros for None)."""
+        system, m = self.system, self.system.control_dim
+        if not (isinstance(x, torch.Tensor) and x.ndim == 2 and x.shape[1] == system.state_dim):
+            system.check_state(x)  # raises the descriptive error
+        if not x.is_floating_point():
+            system.check_state(x)
+        B = x.shape[0]
+        if u_ref is not None and not (isinstance(u_ref, torch.Tensor) and u_ref.shape == (B, m)):
+            shape = tuple(u_ref.shape) if isinstance(u_ref, torch.Tensor) else type(u_ref).__name__
+            raise ValueError(f"u_ref must have shape {(B, m)}, got {shape}")
+        checks = [torch.isfinite(x).all()] + ([] if u_ref is None else [torch.isfinite(u_ref).all()])
+        finite = torch.stack(checks).tolist()
+        if not finite[0]:
+            system.check_state(x)
+        if u_ref is None:
+            return x.new_zeros(B, m, dtype=torch.float64)
+        if not finite[1]:
+            raise ValueError("u_ref must be finite, got NaN or Inf")
+        return u_ref.to(torch.float64)
+
+    # -- rows, domains and the target -----------------------------------------------------------------
+    def _rows(self, x: torch.Tensor) -> _Rows:
+        """Every tower's top row at the checked states `x`, and where each tower is in its domain."""
+        B, m, f64 = x.shape[0], self.system.control_dim, torch.float64
+        a_rows, b_rows, masks = [], [], []
+        for tower in self.barriers:
+            ev = tower.evaluate_checked(x)
+            a, b = ev.a.to(f64), ev.b.to(f64)
+            masks.append(_in_domain(ev.levels, a, b))
+            a_rows.append(a)
+            b_rows.append(b)
+        c = e = None
+        lyapunov_in_domain = torch.ones(B, dtype=torch.bool, device=x.device)
+        if self.lyapunov is not None:
+            ev = self.lyapunov.evaluate_checked(x)
+            c, e = ev.a.to(f64), ev.b.to(f64)
+            lyapunov_in_domain = _in_domain(ev.levels, c, e)
+        if not a_rows:
+            empty = torch.zeros(B, 0, dtype=torch.bool, device=x.device)
+            return _Rows(
+                x.new_zeros(B, 0, dtype=f64), x.new_zeros(B, 0, m, dtype=f64), empty, c, e, lyapunov_in_domain
+            )
+        return _Rows(
+            torch.stack(a_rows, 1), torch.stack(b_rows, 1), torch.stack(masks, 1), c, e, lyapunov_in_domain
+        )
+
+    def _target(self, rows: _Rows, recovery: torch.Tensor, u_ref: torch.Tensor) -> torch.Tensor:
+        """The control the QP stays closest to: u_ref, or a recovery / Lyapunov-fallback vertex (B, m)."""
+        target = u_ref
+        if self.lyapunov is not None and self.lyapunov_fallback == "recover":
+            fallback = self._ascent_vertex(_unit(rows.e)[:, None, :], u_ref)
+            target = torch.where(rows.lyapunov_in_domain[:, None], target, fallback)
+        if rows.a.shape[1]:
+            broken = ~rows.in_domain  # (B, K): the recovery raises ψ_{r_b−1} of each broken tower
+            direction = torch.where(broken[:, :, None], _unit(rows.b), torch.zeros_like(rows.b))
+            target = torch.where(recovery[:, None], self._ascent_vertex(direction, u_ref), target)
+        return target
+
+    def _ascent_vertex(self, directions: torch.Tensor, u_ref: torch.Tensor) -> torch.Tensor:
+        """argmax over the box of Σ_j d_jᵀu for unit directions `directions` (B, J, m): each control at its
+        bound in the sign of the summed direction, at u_ref (clipped) where it has no authority (B, m)."""
+        d = directions.sum(dim=1).detach()
+        tol = _AUTHORITY_TOL * torch.linalg.vector_norm(d, dim=1, keepdim=True)
+        lo, hi = self.u_lo.to(u_ref.dtype), self.u_hi.to(u_ref.dtype)
+        up = torch.where(torch.isfinite(hi), hi, u_ref + self.recovery_step)
+        down = torch.where(torch.isfinite(lo), lo, u_ref - self.recovery_step)
+        return torch.where(d > tol, up, torch.where(d < -tol, down, self._clip(u_ref)))
+
+    def _clip(self, u: torch.Tensor) -> torch.Tensor:
+        return torch.maximum(torch.minimum(u, self.u_hi.to(u.dtype)), self.u_lo.to(u.dtype))
+
+    # -- the QP ---------------------------------------------------------------------------------------
+    def _solve_qp(
+        self, rows: _Rows, lyapunov_on: torch.Tensor, target: torch.Tensor, soft: bool
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Assemble `min ½zᵀHz + qᵀz s.t. Gz ≤ h` with z = (u, [δ], [s_1 … s_K]) and solve it.
+
+        Rows of towers out of their domain (and the Lyapunov row where `lyapunov_on` is False) enter as the
+        harmless row 1 + 0ᵀu ≥ 0. Returns u (B, m), δ (B,) and the solver's feasibility (B,).
+        """
+        B, K, m = rows.b.shape
+        has_lyapunov = rows.c is not None
         n_slack = K if soft else 0
-        n = m + n_delta + n_slack
-        H = torch.zeros(n, n, dtype=dtype, device=device)
-        H[:m, :m] = self.Q.to(dtype)  # the δ entry is set with the Lyapunov row below
-        if n_slack:  # ρ relative to the control weight, so that breaking a row costs more than any control
-            rho = self.elastic_weight * float(torch.diagonal(self.Q).max())
-            H[m + n_delta :, m + n_delta :] = rho * torch.eye(K, dtype=dtype, device=device)
-        q = torch.cat([-(u_ref @ self.Q.to(dtype)), u_ref.new_zeros(B, n - m)], dim=1)
-
-        # Every row is scaled to unit norm first: the solution does not change, the conditioning does
-        # (|b| ≈ 1e−7 next to |a| ≈ 10 on the pendulum). The scale is detached, which is exact: the solution
-        # is the same for any positive scaling of a row.
-        def unit(G_row: torch.Tensor, h_row: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-            norm = torch.linalg.vector_norm(torch.cat([G_row, h_row[..., None]], dim=-1), dim=-1)
-            norm = norm.detach().clamp_min(1e-300)
-            return G_row / norm[..., None], h_row / norm
-
-        # barrier rows: −b_kᵀu (− s_k) ≤ a_k, the slack s_k in units of the normalised row
-        Gb, hb = unit(torch.cat([-b, b.new_zeros(B, K, n_delta)], dim=2), a)
-        if n_slack:
-            Gb = torch.cat([Gb, -torch.eye(K, dtype=dtype, device=device).expand(B, K, K)], dim=2)
-        G_rows, h_rows = [Gb], [hb]
+        n = m + int(has_lyapunov) + n_slack
+        H, q = self._objective(target, n, n_slack)
+        a = torch.where(rows.in_domain, rows.a, 1.0)
+        b = torch.where(rows.in_domain[:, :, None], rows.b, 0.0)
+        G_b, h_b = self._barrier_rows(a, b, int(has_lyapunov), n_slack)
+        G_rows, h_rows = [G_b], [h_b]
         delta_scale = None
-        if c is not None:
-            # Lyapunov row −eᵀu − δ ≤ c, in the variable δ̂ = δ / s with s = max(‖(e, c)‖, 1) (detached):
-            # −(e/s)ᵀu − δ̂ ≤ c/s, cost ½ p s² δ̂². The same problem, but δ̂ stays O(1) where the tower's
-            # values are huge (χ_1 → 0⁺ near the edge of its domain gives |c| ~ 1e5), which would otherwise
-            # leave δ a coefficient of 1e−6 after row normalisation and no solver a usable tolerance.
-            delta_scale = (
-                torch.linalg.vector_norm(torch.cat([e, c[:, None]], dim=1), dim=1).detach().clamp_min(1.0)
-            )
-            Gl = torch.cat([-e / delta_scale[:, None], -torch.ones_like(c)[:, None]], dim=1)
-            hl = c / delta_scale
-            G_rows.append(torch.cat([Gl, e.new_zeros(B, n_slack)], dim=1)[:, None, :])
-            h_rows.append(hl[:, None])
+        if has_lyapunov:
+            c = torch.where(lyapunov_on, rows.c, 1.0)
+            e = torch.where(lyapunov_on[:, None], rows.e, 0.0)
+            G_l, h_l, delta_scale = self._lyapunov_row(c, e, n_slack)
+            G_rows.append(G_l)
+            h_rows.append(h_l)
             H = H.expand(B, n, n).clone()
-            H[:, m, m] = (self.p * delta_scale**2).clamp_max(
-                _MAX_WEIGHT_RATIO * float(torch.diagonal(self.Q).max())
-            )
-        G = torch.cat(G_rows, dim=1)
-        h = torch.cat(h_rows, dim=1)
-        box_G, box_h = self._box_rows(B, n, dtype, device)
-        G = torch.cat([G, box_G], dim=1)
-        h = torch.cat([h, box_h], dim=1)
-        sol = qp.solve(H, q, G, h, backend=self.backend)
+            H[:, m, m] = (self.p * delta_scale**2).clamp_max(_MAX_WEIGHT_RATIO * self._q_max())
+        G_box, h_box = self._box_rows(B, n, target.device)
+        sol = qp.solve(
+            H, q, torch.cat([*G_rows, G_box], 1), torch.cat([*h_rows, h_box], 1), backend=self.backend
+        )
         z = sol.z
-        delta = z[:, m] * delta_scale if n_delta else z.new_zeros(B)
+        delta = z[:, m] * delta_scale if has_lyapunov else z.new_zeros(B)
         return z[:, :m], delta, sol.feasible
 
-    def _box_rows(self, B: int, n: int, dtype: torch.dtype, device: torch.device):
-        m = self.system.control_dim
-        eye = torch.eye(m, n, dtype=dtype, device=device)
-        rows, rhs = [], []
-        hi, lo = self.u_hi.to(dtype), self.u_lo.to(dtype)
-        for i in range(m):
-            if math.isfinite(float(hi[i])):
-                rows.append(eye[i])
-                rhs.append(hi[i])
-            if math.isfinite(float(lo[i])):
-                rows.append(-eye[i])
-                rhs.append(-lo[i])
-        if not rows:
-            return torch.zeros(B, 0, n, dtype=dtype, device=device), torch.zeros(
-                B, 0, dtype=dtype, device=device
+    def _q_max(self) -> float:
+        return float(torch.diagonal(self.Q).max())
+
+    def _objective(self, target: torch.Tensor, n: int, n_slack: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """H (n, n) and q (B, n) of ½(u − target)ᵀQ(u − target) [+ ½ p δ², set with the Lyapunov row]
+        [+ ½ ρ Σ s_k², ρ = elastic_weight · max diag Q: breaking a row costs more than any control]."""
+        B, m = target.shape
+        H = torch.zeros(n, n, dtype=target.dtype, device=target.device)
+        H[:m, :m] = self.Q.to(target.dtype)
+        if n_slack:
+            H[n - n_slack :, n - n_slack :] = (
+                self.elastic_weight * self._q_max() * torch.eye(n_slack, dtype=H.dtype)
             )
-        return torch.stack(rows).expand(B, -1, -1), torch.stack(rhs).expand(B, -1)
+        q = torch.cat([-(target @ self.Q.to(target.dtype)), target.new_zeros(B, n - m)], dim=1)
+        return H, q
+
+    @staticmethod
+    def _barrier_rows(
+        a: torch.Tensor, b: torch.Tensor, n_delta: int, n_slack: int
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Rows −b_kᵀu (− s_k) ≤ a_k, each scaled to unit norm (B, K, n), (B, K).
+
+        Scaling a row does not change the solution, only the conditioning (|b| ≈ 1e−7 next to |a| ≈ 10 on
+        the pendulum); the scale is detached, which is exact for the same reason. The elastic slack s_k is
+        in units of the normalised row.
+        """
+        B, K, _ = b.shape
+        G = torch.cat([-b, b.new_zeros(B, K, n_delta)], dim=2)
+        norm = (
+            torch.linalg.vector_norm(torch.cat([G, a[..., None]], dim=-1), dim=-1).detach().clamp_min(1e-300)
+        )
+        G, h = G / norm[..., None], a / norm
+        if n_slack:
+            G = torch.cat([G, -torch.eye(K, dtype=b.dtype, device=b.device).expand(B, K, K)], dim=2)
+        return G, h
+
+    @staticmethod
+    def _lyapunov_row(
+        c: torch.Tensor, e: torch.Tensor, n_slack: int
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The row −eᵀu − δ ≤ c in the variable δ̂ = δ / s, s = max(‖(e, c)‖, 1) (detached): (B, 1, n),
+        (B, 1) and s (B,).
+
+        −(e/s)ᵀu − δ̂ ≤ c/s with cost ½ p s² δ̂² is the same problem, but δ̂ stays O(1) where the tower's values
+        are huge (χ_1 → 0⁺ near the edge of its domain gives |c| ~ 1e5), which would otherwise leave δ a
+        coefficient of 1e−6 after row normalisation and no solver a usable tolerance.
+        """
+        s = torch.linalg.vector_norm(torch.cat([e, c[:, None]], dim=1), dim=1).detach().clamp_min(1.0)
+        G = torch.cat(
+            [-e / s[:, None], -torch.ones_like(c)[:, None], e.new_zeros(e.shape[0], n_slack)], dim=1
+        )
+        return G[:, None, :], (c / s)[:, None], s
+
+    def _box_rows(self, B: int, n: int, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+        """u ≤ u_hi and −u ≤ −u_lo: (B, 2m, n), (B, 2m). An infinite bound enters as the zero row 0 ≤ 1,
+        which the solver prunes; no host synchronisation."""
+        m = self.system.control_dim
+        eye = torch.eye(m, n, dtype=torch.float64, device=device)
+        bounds = torch.cat([self.u_hi, -self.u_lo]).to(device)
+        finite = torch.isfinite(bounds)
+        G = torch.where(finite[:, None], torch.cat([eye, -eye]), 0.0)
+        return G.expand(B, -1, -1), torch.where(finite, bounds, 1.0).expand(B, -1)
 
     # -- persistence --------------------------------------------------------------------------------
     def config(self) -> dict[str, Any]:
-        """Plain data (no code) describing the layer; :func:`load_safety_layer` rebuilds it."""
+        """Plain data (no code) describing the layer; `load_safety_layer` rebuilds it."""
         return {
             "system": self.system.config(),
             "barriers": [t.config() for t in self.barriers],
@@ -304,24 +468,26 @@ class SafetyLayer(nn.Module):
             "backend": self.backend,
             "mode": self.mode,
             "elastic_weight": self.elastic_weight,
+            "lyapunov_fallback": self.lyapunov_fallback,
+            "recovery_step": self.recovery_step,
         }
 
     @classmethod
     def from_config(cls, config: dict[str, Any]) -> SafetyLayer:
-        """Build a layer from plain data: :meth:`config` output, or the ``layer:`` section of a YAML config.
+        """Build a layer from plain data: `config` output, or the `layer:` section of a YAML config.
 
-        Missing entries take the constructor's defaults; towers may be written as in :func:`build_tower`.
+        Missing entries take the constructor's defaults; towers may be written as in `build_tower`. An
+        unknown key is an error that names it.
         """
+        check_keys("layer", config, {"system", "barriers", "lyapunov", *_OPTIONS}, required=("system",))
         system = build_system(config["system"])
-        barriers = [build_tower({**c, "kind": "barrier"}, system) for c in config.get("barriers", [])]
+        barrier_configs = config.get("barriers") or []
+        if not isinstance(barrier_configs, list):
+            raise ValueError(f"layer.barriers must be a list of towers, got {type(barrier_configs).__name__}")
+        barriers = [build_tower({**c, "kind": "barrier"}, system) for c in barrier_configs]
         lyap = config.get("lyapunov")
         lyapunov = None if lyap is None else build_tower({**lyap, "kind": "lyapunov"}, system)
-        options = {
-            k: config[k]
-            for k in ("Q", "p", "u_lo", "u_hi", "backend", "mode", "elastic_weight")
-            if k in config
-        }
-        return cls(system, barriers, lyapunov, **options)
+        return cls(system, barriers, lyapunov, **{k: config[k] for k in _OPTIONS if k in config})
 
     def save(self, path: str | os.PathLike) -> None:
         """Write the configuration and the tensors to one file, atomically (never a half-written file)."""
@@ -331,26 +497,17 @@ class SafetyLayer(nn.Module):
             "config": self.config(),
             "state_dict": {k: v.detach().cpu() for k, v in self.state_dict().items()},
         }
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-        try:
-            with os.fdopen(fd, "wb") as fh:
-                torch.save(payload, fh)
-                fh.flush()
-                os.fsync(fh.fileno())
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
+        write_atomic(path, lambda fh: torch.save(payload, fh))
 
 
 def load_safety_layer(path: str | os.PathLike, map_location: str | torch.device | None = None) -> SafetyLayer:
-    """Rebuild a :class:`SafetyLayer` saved with :meth:`SafetyLayer.save`.
+    """Rebuild a `SafetyLayer` saved with `SafetyLayer.save`.
 
-    The file is read with ``torch.load(weights_only=True)``: only tensors and plain data, no code runs.
+    The file is read with `torch.load(weights_only=True)`: only tensors and plain data, no code runs.
     User-defined systems and state functions must be imported before loading (they are found by name).
     """
+    from pathlib import Path
+
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"no safety-layer file at {path}")
@@ -377,6 +534,33 @@ def load_safety_layer(path: str | os.PathLike, map_location: str | torch.device 
     return layer.to(map_location) if map_location is not None else layer
 
 
+def _in_domain(levels: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """(B,) bool: all levels > 0 and the row finite (ψ_i = 0 exactly makes γ/ψ_i infinite)."""
+    finite = torch.isfinite(a) & torch.isfinite(b).all(dim=-1)
+    return (levels > 0).all(dim=1) & torch.isfinite(levels).all(dim=1) & finite
+
+
+def _unit(v: torch.Tensor) -> torch.Tensor:
+    """v / ‖v‖ along the last axis, 0 where v is zero or not finite."""
+    v = torch.where(torch.isfinite(v), v, torch.zeros_like(v))
+    norm = torch.linalg.vector_norm(v, dim=-1, keepdim=True)
+    return torch.where(norm > 0, v / norm.clamp_min(1e-300), torch.zeros_like(v))
+
+
+def _take(rows: _Rows, idx: torch.Tensor) -> _Rows:
+    def pick(t: torch.Tensor | None) -> torch.Tensor | None:
+        return None if t is None else t[idx]
+
+    return _Rows(
+        rows.a[idx],
+        rows.b[idx],
+        rows.in_domain[idx],
+        pick(rows.c),
+        pick(rows.e),
+        rows.lyapunov_in_domain[idx],
+    )
+
+
 def _get(payload: Any, key: str) -> Any:
     return payload.get(key) if isinstance(payload, dict) else type(payload).__name__
 
@@ -392,7 +576,7 @@ def _control_weight(Q: Sequence[float] | torch.Tensor | float, m: int) -> torch.
     if Q.shape != (m, m):
         raise ValueError(f"Q must be ({m}, {m}), ({m},) or a float, got shape {tuple(Q.shape)}")
     if not bool(torch.isfinite(Q).all()) or not torch.allclose(Q, Q.T):
-        raise ValueError("Q must be finite and symmetric")
+        raise ValueError(f"Q must be finite and symmetric, got {Q.tolist()}")
     if float(torch.linalg.eigvalsh(Q).min()) <= 0:
         raise ValueError(f"Q must be positive definite, got eigenvalues {torch.linalg.eigvalsh(Q).tolist()}")
     return Q
@@ -405,5 +589,5 @@ def _bound(name: str, value: Sequence[float] | None, m: int, default: float) -> 
     if t.shape != (m,):
         raise ValueError(f"{name} must have {m} entries (control_dim), got {t.shape[0]}")
     if bool(torch.isnan(t).any()):
-        raise ValueError(f"{name} contains NaN")
+        raise ValueError(f"{name} must not contain NaN, got {t.tolist()}")
     return t

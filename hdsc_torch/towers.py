@@ -1,4 +1,4 @@
-"""Barrier and Lyapunov towers (DESIGN sections 2.3 and 2.4): from h or V₀ to one affine QP row.
+"""Barrier and Lyapunov towers (`docs/theory.md` §3–4): from h or V₀ to one affine QP row.
 
 **Barrier tower**, relative degree r_b ≥ 1, gains γ_0 … γ_{r_b−1} > 0 and class-K α_0 … α_{r_b−1}:
 
@@ -17,14 +17,14 @@ optional decay c ≥ 0:
 
 the row that the QP relaxes with a slack. The state must satisfy χ_i(x) > 0 for i < r_l.
 
-Both towers are ``nn.Module``s whose learnable parameters (log γ_i or log υ_i, the class-K gains, d) receive
+Both towers are `nn.Module`s whose learnable parameters (log γ_i or log υ_i, the class-K gains, d) receive
 gradients from the rows; the rows are differentiable with respect to x as well. They compute in float64 by
-default (DESIGN section 3: the reciprocal chain makes |b| tiny next to |a|; float32 loses the row).
+default (the reciprocal chain makes |b| tiny next to |a|; float32 loses the row).
 
-How the rows are computed is an *engine*, chosen with ``engine=``: ``"fast"`` (the default) captures f, G,
+How the rows are computed is an *engine*, chosen with `engine=`: `"fast"` (the default) captures f, G,
 Σ and h once, derives the tower symbolically with the exact Itô chain rule and runs the emitted elementwise
-torch code (:mod:`hdsc_torch.engines.fast`), falling back to the reference with a warning where it cannot;
-``"reference"`` is plain nested autograd (:mod:`hdsc_torch.engines.reference`), exact and exponential in
+torch code (`hdsc_torch.engines.fast`), falling back to the reference with a warning where it cannot;
+`"reference"` is plain nested autograd (`hdsc_torch.engines.reference`), exact and exponential in
 the relative degree — the oracle the fast engine is tested against.
 """
 
@@ -32,46 +32,50 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
-from typing import Literal
 
 import torch
 from torch import nn
 
+from hdsc_torch._config import check_keys, check_option
 from hdsc_torch.classk import ClassK, as_class_k
-from hdsc_torch.engines import TowerEvaluation, make_engine
+from hdsc_torch.engines import EngineName, TowerEvaluation, TowerKind, make_engine
 from hdsc_torch.systems.base import ControlAffineSDE
 
 #: ∇ψ_i·G counts as zero where ‖∇ψ_i·G‖ ≤ this × ‖∇ψ_i‖ ‖G‖ (plus an absolute floor). Structural zeros
 #: come out exactly 0 (or at rounding level); genuine authority can be tiny: 7e−11 relative on the pendulum
-#: Lyapunov tower with d = 1000 at rest (DESIGN section 3), so the threshold sits far below that.
+#: Lyapunov tower with d = 1000 at rest (`docs/theory.md`, engines), so the threshold sits far below that.
 RELATIVE_DEGREE_TOL = 1e-12
 
 Scalar = float | int | torch.Tensor
 
 
 class _Tower(nn.Module):
-    """What both towers share: the system, the root function, the chain of reciprocal steps, an engine."""
+    """What both towers share: the system, the root function, the chain of reciprocal steps, an engine.
 
-    kind: Literal["barrier", "lyapunov"]
-    level_symbol: str
+    Satisfies `hdsc_torch.engines.TowerSpec`, the contract the engines are written against.
+    """
+
+    kind: TowerKind
+    d: torch.Tensor | None
+    decay: float
 
     def __init__(
         self,
         system: ControlAffineSDE,
-        root: Callable[[torch.Tensor], torch.Tensor],
+        function: Callable[[torch.Tensor], torch.Tensor],
         relative_degree: int,
         weights: Sequence[Scalar] | Scalar,
         class_k: Sequence[ClassK | Scalar] | ClassK | Scalar,
         n_steps: int,
         names: tuple[str, str, str],
-        engine: str,
+        engine: EngineName,
         dtype: torch.dtype,
     ):
         super().__init__()
         if not isinstance(system, ControlAffineSDE):
             raise ValueError(f"system must be a ControlAffineSDE, got {type(system).__name__}")
-        if not callable(root):
-            raise ValueError(f"{names[0]} must be a callable (B, n) → (B,), got {type(root).__name__}")
+        if not callable(function):
+            raise ValueError(f"{names[0]} must be a callable (B, n) → (B,), got {type(function).__name__}")
         if isinstance(relative_degree, bool) or not isinstance(relative_degree, int) or relative_degree < 1:
             raise ValueError(f"relative_degree must be an int >= 1, got {relative_degree!r}")
         if dtype not in (torch.float32, torch.float64):
@@ -80,9 +84,8 @@ class _Tower(nn.Module):
         self.system = system
         self.relative_degree = relative_degree
         self.dtype = dtype
-        if isinstance(root, nn.Module):
-            self.root_module = root  # registered: its parameters are part of the tower
-        self._root = root
+        #: h or V_0 as given; an nn.Module is registered, so that its parameters are part of the tower
+        self.function = function
         self._root_name = root_name
         w = _positive_vector(weights, n_steps, weight_name, dtype)
         self.log_weights = nn.Parameter(w.log())
@@ -92,10 +95,10 @@ class _Tower(nn.Module):
         self._engine = make_engine(engine, self)
         self._relative_degree_checked = False
 
-    # -- what engines read ------------------------------------------------------------------------
+    # -- the TowerSpec interface the engines read -----------------------------------------------------
     def root(self, x: torch.Tensor) -> torch.Tensor:
         """h(x) or V_0(x) (B,), shape- and dtype-checked."""
-        value = self._root(x)
+        value = self.function(x)
         if not isinstance(value, torch.Tensor) or tuple(value.shape) != (x.shape[0],):
             shape = tuple(value.shape) if isinstance(value, torch.Tensor) else type(value).__name__
             raise ValueError(
@@ -112,20 +115,31 @@ class _Tower(nn.Module):
         return self.log_weights.exp()
 
     def steps(self) -> list[tuple[torch.Tensor, ClassK]]:
-        """``[(weight_i, class-K_i)]`` of the reciprocal steps, bottom to top."""
+        """`[(weight_i, class-K_i)]` of the reciprocal steps, bottom to top."""
         return list(zip(self.weights().unbind(0), self.class_k, strict=True))
 
     # -- public API -------------------------------------------------------------------------------
     def evaluate(self, x: torch.Tensor, *, validate: bool = True) -> TowerEvaluation:
-        """Levels and the top row at ``x`` (B, n) (see :meth:`levels`, :meth:`constraint`).
+        """Levels and the top row at `x` (B, n) (see `levels`, `constraint`).
 
-        With ``validate=False`` a state outside the domain (some level ≤ 0) is not an error: its row is then
-        meaningless, and the caller must mask it with ``(levels > 0).all(1)`` (closed-loop rollouts do).
+        `x` is checked (shape, dtype, finite). With `validate=False` a state outside the domain (some level
+        ≤ 0) is not an error: its row is then meaningless and the caller masks it with
+        `(levels > 0).all(1)`.
         """
-        x = self._prepare(x)
+        self.system.check_state(x)
+        return self._evaluate(x, validate)
+
+    def evaluate_checked(self, x: torch.Tensor) -> TowerEvaluation:
+        """`evaluate` for states the caller has already checked (finite, (B, n), floating): no host
+        synchronisation and no domain check, so a closed-loop step validates its state once for all towers.
+        Only the first call of a tower checks the declared relative degree."""
+        return self._evaluate(x, validate=False)
+
+    def _evaluate(self, x: torch.Tensor, validate: bool) -> TowerEvaluation:
+        x = x.to(self.dtype)
         check_lie = not self._relative_degree_checked
         ev = self._engine.evaluate(x, with_lie=check_lie)
-        if validate:
+        if validate:  # a state outside the domain is named before anything else is judged there
             self._check_levels(ev.levels)
         if check_lie:
             self._check_relative_degree(ev)
@@ -133,49 +147,46 @@ class _Tower(nn.Module):
         return ev
 
     def levels(self, x: torch.Tensor) -> torch.Tensor:
-        """The tower's levels below the top row at ``x`` (B, n), one column per level."""
+        """The tower's levels below the top row at `x` (B, n), one column per level."""
         return self.evaluate(x).levels
 
     def constraint(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """The top row ``(a, b)``: a (B,), b (B, m), meaning a + bᵀu ≥ 0."""
+        """The top row `(a, b)`: a (B,), b (B, m), meaning a + bᵀu ≥ 0."""
         ev = self.evaluate(x)
         return ev.a, ev.b
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Same as :meth:`constraint`."""
+        """Same as `constraint`."""
         return self.constraint(x)
 
     def check_relative_degree(self, x: torch.Tensor) -> None:
-        """Raise ValueError if the declared relative degree contradicts the system at the states ``x``."""
-        self._check_relative_degree(self._engine.evaluate(self._prepare(x), with_lie=True))
+        """Raise ValueError if the declared relative degree contradicts the system at the states `x`."""
+        self.system.check_state(x)
+        self._check_relative_degree(self._engine.evaluate(x.to(self.dtype), with_lie=True))
         self._relative_degree_checked = True
 
     # -- persistence ------------------------------------------------------------------------------
     def config(self) -> dict:
-        """Plain data that, with the system, rebuilds this tower (see :func:`build_tower`)."""
-        if not hasattr(self._root, "config"):
+        """Plain data that, with the system, rebuilds this tower (see `build_tower`)."""
+        if not hasattr(self.function, "config"):
             raise ValueError(
-                f"{self._root_name} is a {type(self._root).__name__}, which cannot be saved as data: use a "
-                "hdsc_torch.functions.StateFunction (e.g. Ball, QuadraticLyapunov) or subclass it"
+                f"{self._root_name} is a {type(self.function).__name__}, which cannot be saved as data: "
+                "use a hdsc_torch.functions.StateFunction (e.g. Ball, QuadraticLyapunov) or subclass it"
             )
         config = {
             "kind": self.kind,
-            "function": self._root.config(),
+            "function": self.function.config(),
             "relative_degree": self.relative_degree,
             self._weight_name: self.weights().detach().tolist(),
             "class_k": [k.config() for k in self.class_k],
             "engine": self.engine_name,
             "dtype": str(self.dtype).removeprefix("torch."),
         }
-        if self.kind == "lyapunov":
+        if self.d is not None:
             config.update(d=float(self.d.detach()), decay=self.decay)
         return config
 
     # -- validation -------------------------------------------------------------------------------
-    def _prepare(self, x: torch.Tensor) -> torch.Tensor:
-        self.system.check_state(x)
-        return x.to(self.dtype)
-
     def _level_name(self, i: int) -> str:
         raise NotImplementedError
 
@@ -185,8 +196,8 @@ class _Tower(nn.Module):
             sample, level = (int(v) for v in torch.nonzero(bad)[0])
             count = int(bad.any(dim=1).sum())
             raise ValueError(
-                f"state outside the tower's domain: {self._level_name(level)}(x) = "
-                f"{float(levels[sample, level].detach()):.6g} is not > 0 at sample {sample} "
+                f"x must lie in the tower's domain, got {self._level_name(level)}(x) = "
+                f"{float(levels[sample, level].detach()):.6g}, not > 0, at sample {sample} "
                 f"({count} of {levels.shape[0]} samples are outside)"
             )
 
@@ -204,16 +215,16 @@ class _Tower(nn.Module):
                 s = int(torch.nonzero(~zero[:, i])[0])
                 raise ValueError(
                     f"relative_degree={r} contradicts the system: ∇{name}·G must vanish below the top, "
-                    f"but |∇{name}·G| = {float(lie[s, i]):.3g} at sample {s} (the relative degree is {i + 1} "
+                    f"got |∇{name}·G| = {float(lie[s, i]):.3g} at sample {s} (the relative degree is {i + 1} "
                     "or the function is wrong)"
                 )
         # b ≡ 0 only where L_G vanishes exactly: genuine authority can be 1e−17 of ‖∇ψ‖‖G‖ (a chain at r = 5
         # with small γ), far below any rounding threshold, and is not a wrong relative degree.
         if bool((lie[:, -1] == 0).all()):
             raise ValueError(
-                f"relative_degree={r} contradicts the system: the top row has b ≡ 0 (∇{names[-1]}·G = 0 "
-                f"at all {ev.b.shape[0]} states); the relative degree is higher than {r}, or the states "
-                "have no control authority"
+                f"relative_degree={r} contradicts the system: the top row must depend on u, got b ≡ 0 "
+                f"(∇{names[-1]}·G = 0 at all {ev.b.shape[0]} states); the relative degree is higher than "
+                f"{r}, or the states have no control authority"
             )
 
     def _lie_names(self) -> list[str]:
@@ -221,20 +232,22 @@ class _Tower(nn.Module):
 
 
 class BarrierTower(_Tower):
-    """Stochastic reciprocal barrier tower of relative degree r_b (DESIGN 2.3); the top row is hard in the QP.
+    """Stochastic reciprocal barrier tower of relative degree r_b (`docs/theory.md` §3); its top row is hard.
 
     Args:
         system: the control-affine SDE.
-        h: callable (B, n) → (B,), the safe set {h > 0}; an ``nn.Module`` h contributes its parameters.
+        h: callable (B, n) → (B,), the safe set {h > 0}; an `nn.Module` h contributes its parameters.
         relative_degree: r_b ≥ 1.
         gamma: r_b positive weights γ_0 … γ_{r_b−1} (a single float is repeated).
-        alpha: r_b class-K modules α_0 … α_{r_b−1}, or floats k meaning ``Linear(k)`` (one is repeated).
-        engine: ``"fast"`` (default: the tower derived symbolically once and emitted as torch code,
-            :mod:`hdsc_torch.engines.fast`) or ``"reference"`` (nested autograd, the test oracle).
+        alpha: r_b class-K modules α_0 … α_{r_b−1}, or floats k meaning `Linear(k)` (one is repeated).
+        engine: `"fast"` (default: the tower derived symbolically once and emitted as torch code,
+            `hdsc_torch.engines.fast`) or `"reference"` (nested autograd, the test oracle).
         dtype: computation dtype, float64 by default.
     """
 
     kind = "barrier"
+    d = None  # no margin, no decay: the TowerSpec fields of a Lyapunov tower
+    decay = 0.0
 
     def __init__(
         self,
@@ -244,7 +257,7 @@ class BarrierTower(_Tower):
         gamma: Sequence[Scalar] | Scalar = 1.0,
         alpha: Sequence[ClassK | Scalar] | ClassK | Scalar = 1.0,
         *,
-        engine: str = "fast",
+        engine: EngineName = "fast",
         dtype: torch.dtype = torch.float64,
     ):
         r = relative_degree if isinstance(relative_degree, int) else 0
@@ -265,7 +278,7 @@ class BarrierTower(_Tower):
 
 
 class LyapunovTower(_Tower):
-    """Stochastic Lyapunov tower of relative degree r_l (DESIGN 2.4); the top row is relaxed in the QP.
+    """Stochastic Lyapunov tower of relative degree r_l (`docs/theory.md` §4); its top row is relaxed.
 
     Args:
         system: the control-affine SDE.
@@ -275,7 +288,7 @@ class LyapunovTower(_Tower):
         beta: r_l − 1 class-K modules β_1 … β_{r_l−1} or floats (a single one is repeated).
         d: the margin of χ_1 = d − 𝓛_0 V_0 − c V_0 (learnable).
         decay: c ≥ 0, a fixed requested decay rate (default 0, the paper's form).
-        engine, dtype: as for :class:`BarrierTower`.
+        engine, dtype: as for `BarrierTower`.
     """
 
     kind = "lyapunov"
@@ -290,7 +303,7 @@ class LyapunovTower(_Tower):
         d: Scalar = 0.0,
         *,
         decay: float = 0.0,
-        engine: str = "fast",
+        engine: EngineName = "fast",
         dtype: torch.dtype = torch.float64,
     ):
         r = relative_degree if isinstance(relative_degree, int) else 1
@@ -352,15 +365,19 @@ def _class_k_list(values: Sequence[ClassK | Scalar] | ClassK | Scalar, n: int, n
 
 
 def build_tower(config: dict, system: ControlAffineSDE) -> BarrierTower | LyapunovTower:
-    """Rebuild a tower from :meth:`BarrierTower.config` / :meth:`LyapunovTower.config` (data only).
+    """Rebuild a tower from `BarrierTower.config` / `LyapunovTower.config` (data only).
 
-    Also the form written by hand in YAML configs: ``engine`` and ``dtype`` may be left out, and the
-    class-K functions may be given as ``alpha``/``beta`` (floats k for ``Linear(k)`` or ``{class, kwargs}``).
+    Also the form written by hand in YAML configs: `engine` and `dtype` may be left out, and the
+    class-K functions may be given as `alpha`/`beta` (floats k for `Linear(k)` or `{class, kwargs}`).
     """
     from hdsc_torch.classk import build_class_k
     from hdsc_torch.functions import build_function
 
     kind = config.get("kind", "barrier")
+    check_option("kind", kind, TowerKind)
+    common_keys = {"kind", "function", "relative_degree", "class_k", "engine", "dtype"}
+    known = common_keys | ({"gamma", "alpha"} if kind == "barrier" else {"upsilon", "beta", "d", "decay"})
+    check_keys(f"{kind} tower", config, known, required=("function", "relative_degree"))
     dtypes = {"float64": torch.float64, "float32": torch.float32}
     if config.get("dtype", "float64") not in dtypes:
         raise ValueError(f"dtype must be one of {sorted(dtypes)}, got {config['dtype']!r}")
@@ -377,18 +394,9 @@ def build_tower(config: dict, system: ControlAffineSDE) -> BarrierTower | Lyapun
     r = config["relative_degree"]
     if kind == "barrier":
         return BarrierTower(system, function, r, config.get("gamma", 1.0), class_k, **common)
-    if kind == "lyapunov":
-        upsilon = config.get("upsilon", 1.0)
-        if r == 1:
-            upsilon, class_k = 1.0, 1.0
-        return LyapunovTower(
-            system,
-            function,
-            r,
-            upsilon,
-            class_k,
-            config.get("d", 0.0),
-            decay=config.get("decay", 0.0),
-            **common,
-        )
-    raise ValueError(f"tower kind must be 'barrier' or 'lyapunov', got {kind!r}")
+    upsilon = config.get("upsilon", 1.0)
+    if r == 1:
+        upsilon, class_k = 1.0, 1.0
+    return LyapunovTower(
+        system, function, r, upsilon, class_k, config.get("d", 0.0), decay=config.get("decay", 0.0), **common
+    )

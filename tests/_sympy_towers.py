@@ -1,4 +1,4 @@
-"""An independent derivation of tower rows with sympy, straight from the definitions (DESIGN 2.3, 2.4).
+"""An independent derivation of tower rows with sympy, straight from the definitions (docs/theory.md §3–4).
 
 No autograd and no chain rule: every level differentiates the expression of γ_i/ψ_i itself. The systems are
 written again here in sympy, so nothing is shared with the torch code under test.

@@ -24,8 +24,10 @@ def test_layer_and_rollout_run_on_device(device, engine):
     assert u.device.type == device
     u.sum().backward()
     assert x.grad.device.type == device and bool(torch.isfinite(x.grad).all())
-    roll = simulate(car, lambda z: layer.solve(z, validate=False).u, x.detach(), 0.05, 0.01, [barrier.root])
+    gen = torch.Generator(device=device).manual_seed(0)
+    roll = simulate(car, layer.solve, x.detach(), 0.05, 0.01, [barrier.function], gen)
     assert roll.x.device.type == device and bool(torch.isfinite(roll.x).all())
+    assert roll.flags["certified"].device.type == device
     if device != "cpu":  # the same numbers as on the CPU
         cpu = layer.to("cpu")(x.detach().cpu())
         torch.testing.assert_close(u.detach().cpu(), cpu, rtol=1e-9, atol=1e-12)

@@ -14,6 +14,7 @@ import warnings
 import pytest
 import torch
 from systems_for_tests import NoisySingleIntegrator2, OffSpanNoise3, car_h, car_V, pendulum_h
+from systems_for_tests import car_states as shared_car_states
 from torch import nn
 
 from hdsc_torch import BarrierTower, LyapunovTower
@@ -109,11 +110,7 @@ def compare(fast, ref, x):
 
 
 def car_states(count=300):
-    g = torch.Generator().manual_seed(2)
-    x = torch.rand(count, 4, generator=g, dtype=D)
-    return torch.stack(
-        [4.5 * x[:, 0] - 0.5, 4.5 * x[:, 1] - 0.5, 6.0 * x[:, 2] - 3.0, 0.2 + 1.3 * x[:, 3]], 1
-    )
+    return shared_car_states(count, seed=2)
 
 
 def test_unicycle_barrier_r2_with_cubic():
@@ -191,8 +188,8 @@ def test_state_dependent_noise_off_the_span_of_G_r3():
 
     # The test can tell: differentiating through Σ(x) matters here (detaching it changes the rows).
     class DetachedSigma(OffSpanNoise3):
-        def sigma(self, x):
-            return super().sigma(x.detach())
+        def diffusion(self, x):
+            return super().diffusion(x.detach())
 
     detached = BarrierTower(DetachedSigma(), offspan_h, 3, gamma=0.1, alpha=3.0, engine="reference")
     a_detached = detached._engine.evaluate(x, with_lie=False).a
@@ -245,8 +242,8 @@ def test_fallback_warns_once_and_matches_reference(h, reason):
         warnings.simplefilter("error", FastEngineFallbackWarning)  # said once, not on every call
         fast.evaluate(x)
     if isinstance(h, nn.Module):  # the root's own parameters still get their gradients
-        (g_fast,) = torch.autograd.grad(fast.evaluate(x).a.sum(), [fast.root_module.radius])
-        (g_ref,) = torch.autograd.grad(ev_ref.a.sum(), [ref.root_module.radius])
+        (g_fast,) = torch.autograd.grad(fast.evaluate(x).a.sum(), [fast.function.radius])
+        (g_ref,) = torch.autograd.grad(ev_ref.a.sum(), [ref.function.radius])
         torch.testing.assert_close(g_fast, g_ref, rtol=0, atol=0)
 
 
@@ -411,7 +408,7 @@ class MatrixSystem(ControlAffineSDE):
         G[:, 2, 0] = 1.0 + 0.1 * torch.cos(x[:, 0])
         return G
 
-    def sigma(self, x):
+    def diffusion(self, x):
         S = torch.zeros(x.shape[0], 3, 2, dtype=x.dtype, device=x.device)
         S[:, :, 0] = 0.05 * x @ self.A.to(x).T
         S[:, 2, 1] = torch.exp(-(x[:, 1] ** 2))

@@ -4,74 +4,29 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import quadprog
 import torch
+from systems_for_tests import (
+    U_HI,
+    U_LO,
+    car_layer,
+    car_states,
+    layer_qp,
+    near_obstacle_states,
+    single_barrier_layer,
+)
 
 from hdsc_torch import BarrierTower, InfeasibleQPError, LyapunovTower, SafetyLayer, load_safety_layer
 from hdsc_torch.functions import Ball, QuadraticLyapunov
 from hdsc_torch.layer import FILE_FORMAT
+from hdsc_torch.qp.testing import quadprog_reference
 from hdsc_torch.systems import Unicycle
 
 D = torch.float64
-U_LO, U_HI = [-10.0, -3.0], [10.0, 3.0]
-
-
-def car_layer(**kwargs):
-    car = Unicycle(sigma=0.1)
-    barriers = [
-        BarrierTower(car, Ball([3.0, 2.5], 0.6), 2, gamma=[1.0, 1.0], alpha=[2.0, 2.0]),
-        BarrierTower(car, Ball([1.0, 1.0], 0.4), 2, gamma=[0.5, 0.5], alpha=[3.0, 3.0]),
-    ]
-    lyap = LyapunovTower(car, QuadraticLyapunov([4.0, 4.0]), 2, upsilon=[1.0], beta=[1.0], d=1.0)
-    options = dict(Q=[1000.0, 10.0], p=1000.0, u_lo=U_LO, u_hi=U_HI)
-    options.update(kwargs)
-    return SafetyLayer(car, barriers, lyap, **options)
 
 
 def states(n):
-    """Admissible car states away from both obstacles, moving at 0.5 … 1.5 m/s."""
-    x = torch.stack(
-        [torch.rand(n) * 0.6, torch.rand(n) * 0.6 + 1.6, torch.rand(n) - 0.5, 0.5 + torch.rand(n)], 1
-    )
-    return x.to(D)
-
-
-def near_obstacle_states(n, layer, seed=0):
-    """Admissible states 0.7 … 1.4 m from the obstacle at (3, 2.5), heading roughly at it: rows are tight."""
-    g = torch.Generator().manual_seed(seed)
-    ang = torch.rand(n, generator=g, dtype=D) * 2 * torch.pi
-    dist = 0.7 + 0.7 * torch.rand(n, generator=g, dtype=D)
-    px, py = 3.0 + dist * torch.cos(ang), 2.5 + dist * torch.sin(ang)
-    heading = torch.atan2(3.0 - px, 2.5 - py) + (torch.rand(n, generator=g, dtype=D) - 0.5)  # θ from +y
-    x = torch.stack([px, py, heading, 0.3 + 0.9 * torch.rand(n, generator=g, dtype=D)], dim=1)
-    ok = torch.ones(n, dtype=torch.bool)
-    for tower in [*layer.barriers, *([layer.lyapunov] if layer.lyapunov is not None else [])]:
-        ok &= (tower.evaluate(x, validate=False).levels > 0).all(1)
-    return x[ok]
-
-
-def quadprog_reference(res, u_ref, Q, p):
-    """Solve the same safety QP with quadprog from the layer's own rows (z = (u, δ))."""
-    out = []
-    for i in range(u_ref.shape[0]):
-        H = np.diag([*np.diag(Q), p]).astype(float)
-        lin = np.concatenate([Q @ u_ref[i].numpy(), [0.0]])  # quadprog maximises linᵀz − ½zᵀHz
-        C, bvec = [], []
-        for k in range(res.a.shape[1]):
-            C.append([*res.b[i, k].tolist(), 0.0])
-            bvec.append(-float(res.a[i, k].detach()))
-        C.append([*res.e[i].tolist(), 1.0])
-        bvec.append(-float(res.c[i].detach()))
-        for j in range(2):
-            row = np.zeros(3)
-            row[j] = 1.0
-            C.append(row.tolist())
-            bvec.append(U_LO[j])
-            C.append((-row).tolist())
-            bvec.append(-U_HI[j])
-        z = quadprog.solve_qp(H, lin, np.array(C).T, np.array(bvec))[0]
-        out.append(z)
-    return np.array(out)
+    """Admissible car states away from both obstacles of `car_layer`, moving at 0.5 … 1.5 m/s."""
+    return car_states(n, low=(0.0, 1.6, -0.5, 0.5), high=(0.6, 2.2, 0.5, 1.5))
 
 
 def test_layer_matches_quadprog_on_its_rows():
@@ -80,7 +35,8 @@ def test_layer_matches_quadprog_on_its_rows():
     u_ref = torch.randn(64, 2, dtype=D) * torch.tensor([2.0, 4.0], dtype=D)
     res = layer.solve(x, u_ref)
     assert bool(res.feasible.all())
-    ref = quadprog_reference(res, u_ref, np.diag([1000.0, 10.0]), 1000.0)
+    ref, _, ok = quadprog_reference(*layer_qp(res, u_ref, layer))
+    assert ok.all()
     np.testing.assert_allclose(res.u.detach().numpy(), ref[:, :2], atol=1e-8, rtol=1e-8)
     np.testing.assert_allclose(res.delta.detach().numpy(), ref[:, 2], atol=1e-8)
     assert float(res.barrier_violation.detach().max()) < 1e-9
@@ -112,14 +68,6 @@ def test_u_ref_outside_the_box_is_projected_when_rows_are_slack():
     assert bool(res.feasible.all())
 
 
-def single_barrier_layer(**kwargs):
-    car = Unicycle(sigma=0.1)
-    tower = BarrierTower(car, Ball([3.0, 2.5], 0.6), 2, gamma=[1.0, 1.0], alpha=[2.0, 2.0])
-    options = dict(Q=[1.0, 1.0], u_lo=U_LO, u_hi=U_HI)
-    options.update(kwargs)
-    return SafetyLayer(car, [tower], None, **options)
-
-
 def test_active_box_and_active_barrier_at_once():
     layer = single_barrier_layer()
     x = near_obstacle_states(400, layer)
@@ -135,11 +83,9 @@ def test_active_box_and_active_barrier_at_once():
     ).any(1)
     both = torch.nonzero(barrier_active & box_active & res.feasible).flatten()
     assert both.numel() >= 5, "the sample must contain cases with a box bound and the barrier active at once"
-    for i in both.tolist():
-        C = np.array([res.b[i, 0].detach().numpy(), [1, 0], [-1, 0], [0, 1], [0, -1]]).T
-        bvec = np.array([-float(res.a[i, 0].detach()), U_LO[0], -U_HI[0], U_LO[1], -U_HI[1]])
-        ref = quadprog.solve_qp(np.eye(2), u_ref[i].numpy(), C, bvec)[0]
-        np.testing.assert_allclose(res.u[i].detach().numpy(), ref, atol=1e-8)
+    ref, _, ok = quadprog_reference(*layer_qp(res, u_ref, layer))
+    assert ok[both.numpy()].all()
+    np.testing.assert_allclose(res.u[both].detach().numpy(), ref[both.numpy(), :2], atol=1e-8)
 
 
 def test_infeasible_samples_are_flagged_never_nan_elastic_reports_violation():
@@ -289,20 +235,25 @@ def test_loaded_layer_inside_another_model_trains_one_step(tmp_path):
 def test_huge_lyapunov_row_near_the_edge_of_its_domain_is_solved():
     """Nearly stopped (v = 0.002): χ_1 → 0⁺, the Lyapunov row is c ≈ −4e5, e ≈ (0.4, 9e4); solved, in the box.
 
-    A regression from a three-obstacle rollout: before δ was rescaled the solver reported it infeasible and
-    the elastic fallback returned u_v = 5 outside u_v ≤ 3. Minimising δ dominates: u = (u_θ max, u_v max).
+    A regression from a three-obstacle rollout (γ = 10, α = 4, υ = β = 1, d = 0): before δ was rescaled the
+    solver reported it infeasible and the elastic fallback returned u_v = 5 outside u_v ≤ 3. Minimising δ
+    dominates: u = (u_θ max, u_v max).
     """
     from hdsc_torch.experiment import load_config
 
-    config = load_config(Path(__file__).parent.parent / "configs" / "car_three_obstacles.yaml")
-    layer = SafetyLayer.from_config(config["layer"])
+    config = load_config(Path(__file__).parent.parent / "configs" / "car_three_obstacles.yaml")["layer"]
+    for tower in config["barriers"]:
+        tower.update(gamma=[10.0, 10.0], alpha=[4.0, 4.0])
+    config["lyapunov"].update(upsilon=[1.0], beta=[1.0], d=0.0, decay=0.0)
+    config["Q"] = [10.0, 1000.0]
+    layer = SafetyLayer.from_config(config)
     x = torch.tensor(
         [[0.058332854586544115, 1.2799860308984712, 0.06101506107412315, 0.00198832905642143]], dtype=D
     )
     res = layer.solve(x)
     assert float(res.c.detach()) < -1e5
     assert bool(res.feasible.all())
-    # within the 1e−8 trade-off of the capped δ weight (layer._MAX_WEIGHT_RATIO)
-    torch.testing.assert_close(res.u, torch.tensor([[10.0, 3.0]], dtype=D), atol=1e-7, rtol=0)
+    # within the 1e−6 trade-off of the capped δ weight (layer._MAX_WEIGHT_RATIO)
+    torch.testing.assert_close(res.u, torch.tensor([[10.0, 3.0]], dtype=D), atol=1e-5, rtol=0)
     row = res.c + (res.e * res.u).sum(1) + res.delta
     assert abs(float(row.detach())) < 1e-6 * abs(float(res.c.detach()))  # δ closes the Lyapunov row exactly

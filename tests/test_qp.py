@@ -13,7 +13,7 @@ import pytest
 import torch
 
 from hdsc_torch.qp import ENUMERATION_MAX_SETS, QPSolution, count_candidate_sets, solve
-from hdsc_torch.qp._testing import (
+from hdsc_torch.qp.testing import (
     generic_qp,
     infeasible_safety_qp,
     quadprog_reference,
@@ -522,7 +522,7 @@ def _good():
     ],
 )
 def test_shape_and_dtype_errors_name_the_parameter(mutate, name):
-    with pytest.raises(ValueError, match=rf"^{name}: expected"):
+    with pytest.raises(ValueError, match=rf"^{name} must "):
         solve(*mutate(*_good()))
 
 
@@ -531,7 +531,7 @@ def test_shape_and_dtype_errors_name_the_parameter(mutate, name):
 def test_non_finite_entries_rejected(name, bad):
     args = dict(zip("QqGh", (t.clone() for t in _good()), strict=True))
     args[name].view(-1)[0] = bad
-    with pytest.raises(ValueError, match=rf"^{name}: expected finite entries"):
+    with pytest.raises(ValueError, match=rf"^{name} must be finite, got NaN or inf"):
         solve(args["Q"], args["q"], args["G"], args["h"])
 
 
@@ -540,7 +540,7 @@ def test_non_positive_definite_Q_rejected(backend):
     Q, q, G, h = _good()
     Q = Q.clone()
     Q[2, 2, 2] = -1.0
-    with pytest.raises(ValueError, match=r"^Q: expected symmetric positive definite.*\[2\]"):
+    with pytest.raises(ValueError, match=r"^Q must be symmetric positive definite, got .*\[2\]"):
         solve(Q, q, G, h, backend=backend)
 
 

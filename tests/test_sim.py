@@ -1,16 +1,13 @@
-"""Rollouts, the Brownian-bridge crossing correction, Clopper–Pearson intervals and the CLI."""
+"""Rollouts, the Brownian-bridge crossing correction and Clopper–Pearson intervals."""
 
-import json
 import math
-from pathlib import Path
 
 import pytest
 import torch
 from scipy.stats import beta
 
-from hdsc_torch import SafetyLayer, load_safety_layer
 from hdsc_torch.evaluation import clopper_pearson
-from hdsc_torch.experiment import load_config
+from hdsc_torch.integrators import Integrator
 from hdsc_torch.sim import simulate
 from hdsc_torch.systems import ChainOfIntegrators
 
@@ -21,13 +18,20 @@ def zero_control(x):
     return torch.zeros(x.shape[0], 1, dtype=x.dtype)
 
 
-@pytest.mark.parametrize("dt", [0.1, 0.01])
-def test_euler_maruyama_noise_scales_with_sqrt_dt(dt):
+@pytest.mark.parametrize("method", ["euler", "rk4"])
+@pytest.mark.parametrize(("dt", "substeps"), [(0.1, 1), (0.01, 1), (0.1, 7)])
+def test_noise_scales_with_sqrt_dt(dt, substeps, method):
     """dx = σ dW: Var x_T = σ² T whatever the step (a dt^1.5 scaling would shrink it with dt)."""
     system = ChainOfIntegrators(1, sigma=0.7)
     N, T = 20_000, 1.0
     roll = simulate(
-        system, zero_control, torch.zeros(N, 1, dtype=D), T, dt, generator=torch.Generator().manual_seed(3)
+        system,
+        zero_control,
+        torch.zeros(N, 1, dtype=D),
+        T,
+        dt,
+        generator=torch.Generator().manual_seed(3),
+        integrator=Integrator(method, substeps),
     )
     var = float(roll.x[-1, :, 0].var())
     # the sample variance of N normals has relative standard deviation √(2/(N−1)) ≈ 1 %
@@ -84,28 +88,5 @@ def test_simulate_validates_inputs():
     system = ChainOfIntegrators(2)
     with pytest.raises(ValueError, match=r"x0 must have shape \(B, 2\)"):
         simulate(system, zero_control, torch.zeros(3, 1, dtype=D), 1.0, 0.1)
-    with pytest.raises(ValueError, match="T and dt must be > 0"):
+    with pytest.raises(ValueError, match="T and dt must be floats > 0"):
         simulate(system, zero_control, torch.zeros(3, 2, dtype=D), 1.0, 0.0)
-
-
-def test_train_cli_runs_the_default_config(tmp_path):
-    import train
-
-    metrics = train.main(["--trajectories", "4", "--T", "0.3", "--output", str(tmp_path)])
-    assert metrics["trajectories"] == 4 and metrics["steps"] == 30
-    saved = json.loads((tmp_path / "metrics.json").read_text())
-    assert saved["violation_rate_ci95"] == metrics["violation_rate_ci95"]
-    layer = load_safety_layer(tmp_path / "safety_layer.pt")
-    assert layer.system.config()["class"] == "Unicycle"
-    assert any((tmp_path / "tensorboard").iterdir())
-
-
-@pytest.mark.parametrize(
-    "path", sorted((Path(__file__).parent.parent / "configs").glob("*.yaml")), ids=lambda p: p.stem
-)
-def test_every_config_builds_and_starts_inside_every_tower_domain(path):
-    config = load_config(path)
-    layer = SafetyLayer.from_config(config["layer"])
-    x0 = torch.tensor([config["simulation"]["x0"]], dtype=D)
-    result = layer.solve(x0)  # validates: raises if x0 is outside a tower's domain
-    assert bool(result.in_domain.all()) and bool(torch.isfinite(result.u).all())

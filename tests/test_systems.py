@@ -77,8 +77,12 @@ def test_config_round_trip(system):
 
 
 def test_unknown_system_class():
-    with pytest.raises(ValueError, match="unknown system class 'Nope'"):
+    with pytest.raises(ValueError, match=r"system class must be one of \[.*'Unicycle'.*\], got 'Nope'"):
         build_system({"class": "Nope", "kwargs": {}})
+    with pytest.raises(ValueError, match=r"system class Unicycle kwargs has unknown key 'sigmaa'"):
+        build_system({"class": "Unicycle", "kwargs": {"sigmaa": 0.1}})
+    with pytest.raises(ValueError, match=r"system class has unknown key 'kwarg'"):
+        build_system({"class": "Unicycle", "kwarg": {}})
 
 
 def test_systems_run_on_other_dtype_and_keep_it():

@@ -6,6 +6,7 @@ import sympy as sp
 import torch
 from _sympy_towers import barrier_rows, lambdify, lyapunov_rows
 from systems_for_tests import NoisySingleIntegrator2, OffSpanNoise3, car_h, car_V, pendulum_h
+from systems_for_tests import car_states as shared_car_states
 from torch.func import functional_call
 
 from hdsc_torch import BarrierTower, LyapunovTower
@@ -76,10 +77,8 @@ def evaluate_sympy(xs, levels, a, b, states):
 
 
 def car_states(n):
-    x = torch.stack(
-        [torch.rand(n) * 2, torch.rand(n) * 2, torch.rand(n) * 2 - 1, 0.3 + torch.rand(n)], dim=1
-    ).to(D)
-    return x
+    """Car states near the start, (x, y) ∈ [0, 2]², |θ| ≤ 1, v ∈ [0.3, 1.3]."""
+    return shared_car_states(n, low=(0.0, 0.0, -1.0, 0.3), high=(2.0, 2.0, 1.0, 1.3))
 
 
 # -- relative degree 1: Clark's stochastic reciprocal CBF, by hand --------------------------------------
@@ -96,7 +95,7 @@ def test_relative_degree_one_is_clarks_condition(engine):
 
     h = 1 - (x**2).sum(1)
     f = torch.stack([-x[:, 1], torch.sin(x[:, 0])], dim=1)
-    S = system.sigma(x)
+    S = system.diffusion(x)
     L0h = (-2 * x * f).sum(1) - (S**2).sum((1, 2))  # ∇h·f + ½ tr(−2I ΣΣᵀ)
     grad_h_sigma = torch.einsum("bn,bnw->bw", -2 * x, S)
     a_hand = k * h + gamma * L0h / h**2 - gamma * (grad_h_sigma**2).sum(1) / h**3
@@ -212,8 +211,8 @@ def test_detaching_sigma_would_be_detected(engine):
     x = torch.tensor([[0.2, 0.1, -0.1]], dtype=D)
 
     class Frozen(OffSpanNoise3):
-        def sigma(self, z):
-            return system.sigma(x).expand(z.shape[0], 3, 2)  # Σ(x) constant in z: the detached version
+        def diffusion(self, z):
+            return system.diffusion(x).expand(z.shape[0], 3, 2)  # Σ(x) constant in z: the detached version
 
     a_true, _ = BarrierTower(system, lambda z: 1 - z[:, 0] ** 2, 3, engine=engine).constraint(x)
     a_frozen, _ = BarrierTower(Frozen(), lambda z: 1 - z[:, 0] ** 2, 3, engine=engine).constraint(x)
@@ -293,10 +292,10 @@ def test_gradients_reach_h_module_parameters():
             return (x[:, 0] - 3.0) ** 2 + (x[:, 1] - 2.5) ** 2 - self.radius**2
 
     tower = BarrierTower(Unicycle(), Obstacle(), 2, engine="reference")
-    assert "root_module.radius" in dict(tower.named_parameters())
+    assert "function.radius" in dict(tower.named_parameters())
     a, _ = tower.constraint(car_states(3))
     a.sum().backward()
-    assert tower.root_module.radius.grad is not None and tower.root_module.radius.grad != 0
+    assert tower.function.radius.grad is not None and tower.function.radius.grad != 0
 
 
 def test_float32_option_and_default_float64():

@@ -6,7 +6,7 @@ import pytest
 import torch
 from systems_for_tests import OffSpanNoise3
 
-from hdsc_torch import BarrierTower, LyapunovTower, generator
+from hdsc_torch import BarrierTower, LyapunovTower, infinitesimal_generator
 from hdsc_torch.classk import ClassK, Cubic, Linear
 from hdsc_torch.systems import ChainOfIntegrators, ControlAffineSDE, ElasticTwoLink, Unicycle
 
@@ -37,11 +37,11 @@ class Broken(OffSpanNoise3):
     def G(self, x):
         return self._break("G", super().G(x))
 
-    def sigma(self, x):
-        return self._break("sigma", super().sigma(x))
+    def diffusion(self, x):
+        return self._break("diffusion", super().diffusion(x))
 
 
-@pytest.mark.parametrize("which", ["f", "G", "sigma"])
+@pytest.mark.parametrize("which", ["f", "G", "diffusion"])
 @pytest.mark.parametrize("how", ["shape", "dtype"])
 def test_wrong_system_outputs_are_named(which, how):
     tower = BarrierTower(Broken(which, how), lambda x: 1 - x[:, 0] ** 2, 3)
@@ -63,10 +63,10 @@ def test_wrong_h_shape_and_dtype():
 @pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
 def test_nan_or_inf_state(bad):
     tower = BarrierTower(Unicycle(), car_h, 2)
-    with pytest.raises(ValueError, match=r"x contains NaN or Inf in samples \[1\]"):
+    with pytest.raises(ValueError, match=r"x must be finite, got NaN or Inf in samples \[1\]"):
         tower.constraint(car_x([0.0, 0.0, 0.0, 1.0], [bad, 0.0, 0.0, 1.0]))
     with pytest.raises(ValueError, match="NaN or Inf"):
-        generator(car_h, Unicycle(), car_x([bad, 0.0, 0.0, 1.0]))
+        infinitesimal_generator(car_h, Unicycle(), car_x([bad, 0.0, 0.0, 1.0]))
 
 
 def test_wrong_state_shape_and_dtype():
@@ -79,7 +79,10 @@ def test_wrong_state_shape_and_dtype():
 
 def test_state_inside_obstacle_names_level_0():
     tower = BarrierTower(Unicycle(), car_h, 2)
-    with pytest.raises(ValueError, match=r"psi_0\(x\) = -0\.36 is not > 0 at sample 1 \(1 of 2"):
+    with pytest.raises(
+        ValueError,
+        match=r"x must lie in the tower's domain, got psi_0\(x\) = -0\.36, not > 0, at sample 1 \(1 of 2",
+    ):
         tower.constraint(car_x([0.0, 0.0, 0.0, 1.0], [3.0, 2.5, 0.0, 1.0]))
 
 
@@ -87,21 +90,25 @@ def test_state_outside_upper_level_names_it():
     # just outside the obstacle, driving fast straight at it: ψ_0 > 0 but ψ_1 < 0
     tower = BarrierTower(Unicycle(), car_h, 2)
     x = car_x([3.0, 1.85, 0.0, 5.0])
-    assert float(tower._engine.evaluate(x, False).levels[0, 0].detach()) > 0
-    with pytest.raises(ValueError, match=r"psi_1\(x\) = -[0-9.e+]+ is not > 0 at sample 0"):
+    assert float(tower.evaluate_checked(x).levels[0, 0].detach()) > 0
+    with pytest.raises(ValueError, match=r"psi_1\(x\) = -[0-9.e+]+, not > 0, at sample 0"):
         tower.levels(x)
 
 
 def test_lyapunov_state_outside_first_level():
     V = lambda x: 0.5 * ((x[:, 0] - 4) ** 2 + (x[:, 1] - 4) ** 2)  # noqa: E731
-    with pytest.raises(ValueError, match=r"chi_1\(x\) = .* is not > 0"):
+    with pytest.raises(ValueError, match=r"chi_1\(x\) = .*, not > 0"):
         LyapunovTower(Unicycle(), V, 2, d=-10.0).constraint(car_x())
 
 
 def test_declared_relative_degree_too_low_means_b_identically_zero():
-    with pytest.raises(ValueError, match=r"relative_degree=1 contradicts the system: the top row has b ≡ 0"):
+    with pytest.raises(
+        ValueError, match=r"relative_degree=1 contradicts the system: the top row must depend on u, got b ≡ 0"
+    ):
         BarrierTower(Unicycle(), car_h, 1).constraint(car_x([0.0, 0.0, 0.3, 1.0], [1.0, 0.0, 0.2, 0.5]))
-    with pytest.raises(ValueError, match="relative_degree=3 contradicts the system: the top row has b ≡ 0"):
+    with pytest.raises(
+        ValueError, match="relative_degree=3 contradicts the system: the top row must depend on u, got b ≡ 0"
+    ):
         BarrierTower(ElasticTwoLink(), lambda x: math.pi**2 - x[:, 0] ** 2, 3).constraint(
             torch.full((2, 8), 0.1, dtype=D)
         )
@@ -192,9 +199,35 @@ def test_class_k_validation():
         Decreasing()
 
 
+@pytest.mark.parametrize("missing", ["f", "G", "diffusion"])
+def test_a_system_without_one_of_its_three_hooks_cannot_be_instantiated(missing):
+    hooks = {
+        "f": lambda self, x: x,
+        "G": lambda self, x: x[:, :, None],
+        "diffusion": lambda self, x: x[:, :, None],
+    }
+    del hooks[missing]
+    Incomplete = type(
+        "Incomplete", (ControlAffineSDE,), {"state_dim": 2, "control_dim": 1, "noise_dim": 1, **hooks}
+    )
+    with pytest.raises(TypeError, match=rf"Can't instantiate abstract class Incomplete.*\b{missing}\b"):
+        Incomplete()
+    complete = type(
+        "Complete", (Incomplete,), {missing: lambda self, x: x if missing == "f" else x[:, :, None]}
+    )
+    assert complete().dynamics(torch.zeros(3, 2, dtype=D))[0].shape == (3, 2)
+
+
 def test_system_declaration_errors():
     class NoDims(ControlAffineSDE):
-        pass
+        def f(self, x):
+            return x
+
+        def G(self, x):
+            return x[:, :, None]
+
+        def diffusion(self, x):
+            return x[:, :, None]
 
     with pytest.raises(ValueError, match="NoDims.state_dim must be a positive int"):
         NoDims()

@@ -1,22 +1,72 @@
 """Tower engines: the evaluators that turn a tower's definition into its levels and top row.
 
-An engine is built from a tower (``Engine(tower)``) and implements
-``evaluate(x, with_lie) -> TowerEvaluation`` for a validated float state batch ``x`` (B, n) in the tower's
-dtype. It reads the tower through its small interface only: ``tower.system``, ``tower.kind``
-(``"barrier"`` or ``"lyapunov"``), ``tower.relative_degree``, ``tower.root(x)`` (h or V_0),
-``tower.steps()`` (the reciprocal weights and class-K modules, bottom to top) and, for Lyapunov towers,
-``tower.d`` and ``tower.decay``. Callers never see which engine runs.
+An engine is built from a `TowerSpec` — the contract below, which `BarrierTower` and `LyapunovTower`
+satisfy — and implements `evaluate(x, with_lie) -> TowerEvaluation` for a validated float state batch `x`
+(B, n) in the spec's dtype. Engines read nothing of a tower but the spec. Callers never see which engine
+runs.
+
+| engine        | what it does                                                                    |
+|---------------|---------------------------------------------------------------------------------|
+| `"reference"` | the tower as defined, by nested autograd: the test oracle (`engines.reference`) |
+| `"fast"`      | derived once symbolically, run as generated torch code (`engines.fast`)          |
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Protocol
+from typing import TYPE_CHECKING, Literal, Protocol
 
 import torch
 
+from hdsc_torch._config import check_option
+
 if TYPE_CHECKING:
-    from hdsc_torch.towers import _Tower
+    from hdsc_torch.classk import ClassK
+    from hdsc_torch.systems.base import ControlAffineSDE
+
+TowerKind = Literal["barrier", "lyapunov"]
+EngineName = Literal["fast", "reference"]
+
+__all__ = [
+    "EngineName",
+    "TowerEngine",
+    "TowerEvaluation",
+    "TowerKind",
+    "TowerSpec",
+    "clear_cache",
+    "make_engine",
+]
+
+
+class TowerSpec(Protocol):
+    """What an engine needs to know of a tower (`docs/theory.md` §3–4).
+
+    Attributes:
+        system: the SDE (f, G, Σ).
+        kind: `"barrier"` (ψ_0 = h) or `"lyapunov"` (χ_1 = d − 𝓛_0 V_0 − c V_0).
+        relative_degree: r ≥ 1.
+        dtype: the computation dtype (float64 by default).
+        function: h or V_0 as given by the user (a callable (B, n) → (B,), possibly an `nn.Module`).
+        d: the Lyapunov margin (0-d tensor), None for a barrier tower.
+        decay: the Lyapunov decay rate c ≥ 0 (0.0 for a barrier tower).
+    """
+
+    system: ControlAffineSDE
+    kind: TowerKind
+    relative_degree: int
+    dtype: torch.dtype
+    function: Callable[[torch.Tensor], torch.Tensor]
+    d: torch.Tensor | None
+    decay: float
+
+    def root(self, x: torch.Tensor) -> torch.Tensor:
+        """h(x) or V_0(x) (B,), shape- and dtype-checked."""
+        ...
+
+    def steps(self) -> list[tuple[torch.Tensor, ClassK]]:
+        """`[(weight_i, class-K_i)]` of the reciprocal steps, bottom to top (γ_i, α_i or υ_i, β_i)."""
+        ...
 
 
 @dataclass
@@ -44,28 +94,20 @@ class TowerEngine(Protocol):
     def evaluate(self, x: torch.Tensor, with_lie: bool) -> TowerEvaluation: ...
 
 
-_ENGINES: dict[str, type] = {}
+def make_engine(name: EngineName, spec: TowerSpec) -> TowerEngine:
+    """The engine `name` for the tower `spec`."""
+    check_option("engine", name, EngineName)
+    if name == "reference":
+        from hdsc_torch.engines.reference import ReferenceEngine
 
-
-def register_engine(name: str, cls: type) -> None:
-    _ENGINES[name] = cls
-
-
-def make_engine(name: str, tower: _Tower) -> TowerEngine:
-    if name not in _ENGINES:
-        raise ValueError(f"engine must be one of {sorted(_ENGINES)}, got {name!r}")
-    return _ENGINES[name](tower)
-
-
-from hdsc_torch.engines.reference import ReferenceEngine  # noqa: E402
-
-register_engine("reference", ReferenceEngine)
-
-
-def _fast_engine(tower: _Tower) -> TowerEngine:
+        return ReferenceEngine(spec)
     from hdsc_torch.engines.fast import FastEngine  # imported lazily: it pulls in symengine
 
-    return FastEngine(tower)
+    return FastEngine(spec)
 
 
-register_engine("fast", _fast_engine)
+def clear_cache() -> None:
+    """Forget every artefact the fast engine derived in this process (the next set-up derives anew)."""
+    from hdsc_torch.engines.fast import clear_cache as _clear
+
+    _clear()

@@ -1,22 +1,22 @@
 """The fast engine: the tower derived once symbolically, evaluated as generated elementwise torch code.
 
-The reference engine nests autograd, and its cost grows about tenfold per level (DESIGN section 3). This
+The reference engine nests autograd, and its cost grows about tenfold per level (README, engines). This
 engine does the calculus once per *configuration* instead of once per call:
 
-1. **Capture.** f, G, Σ (``system.dynamics``) and the root function (h or V_0) are traced with ``make_fx``
+1. **Capture.** f, G, Σ (`system.dynamics`) and the root function (h or V_0) are traced with `make_fx`
    and their aten graph is translated into symengine expressions of one sample's state symbols
-   x_0 … x_{n−1} (:mod:`hdsc_torch.engines._symbolic.capture`). The user keeps writing plain torch.
-2. **Derivation.** The levels follow from DESIGN 2.3/2.4 with the exact Itô chain rule of DESIGN 2.2,
+   x_0 … x_{n−1} (`hdsc_torch.engines._symbolic.capture`). The user keeps writing plain torch.
+2. **Derivation.** The levels follow from `docs/theory.md` §3–4 with the exact Itô chain rule of §2,
 
        𝓛_u(γ/ψ) = −γ 𝓛_uψ/ψ² + γ ‖∇ψᵀΣ‖²/ψ³,
        ψ_{i+1} = α_i(ψ_i) − 𝓛_0(γ_i/ψ_i),        a + bᵀu = α_{r−1}(ψ_{r−1}) − 𝓛_u(γ_{r−1}/ψ_{r−1}),
 
    where 𝓛_0φ = ∇φ·f + ½ Σ_j Σ_jᵀ∇²φ Σ_j differentiates through f(x) *and* Σ(x) (the symbols carry the state
    dependence, nothing is detached). Each level is derived from the previous level's expression; the
-   weights γ_i (υ_i), the class-K gains and d stay symbols (:mod:`hdsc_torch.engines._symbolic.derive`).
+   weights γ_i (υ_i), the class-K gains and d stay symbols (`hdsc_torch.engines._symbolic.derive`).
 3. **Code generation.** Common-subexpression elimination and one straight-line program of elementwise torch
-   ops of the state columns and the parameter tensors (:mod:`hdsc_torch.engines._symbolic.codegen`), with a
-   generated reverse-mode backward (:mod:`hdsc_torch.engines._symbolic.program`): rows differentiable with
+   ops of the state columns and the parameter tensors (`hdsc_torch.engines._symbolic.codegen`), with a
+   generated reverse-mode backward (`hdsc_torch.engines._symbolic.program`): rows differentiable with
    respect to x and every learnable parameter, to any order, on any device and dtype.
 
 The derived artefact is cached in memory under everything that determines it — the system's class and
@@ -24,10 +24,10 @@ configuration, the traced graph with its constants, the tower kind, r, the class
 — so towers that differ only in their gain values share it, and a rollout pays the set-up once.
 
 **Fallback.** Where the fast path cannot represent a tower exactly — an op without a symbolic translation,
-data-dependent control flow, a tensor requiring grad inside f, G, Σ or the root (an ``nn.Module`` root with
-trainable parameters), a class-K module that overrides ``forward``, a capture that disagrees with the user's
+data-dependent control flow, a tensor requiring grad inside f, G, Σ or the root (an `nn.Module` root with
+trainable parameters), a class-K module that overrides `forward`, a capture that disagrees with the user's
 functions on real states — the engine evaluates with the reference engine and says so once with a
-:class:`FastEngineFallbackWarning` naming the reason. It never returns a row it could not derive exactly.
+`FastEngineFallbackWarning` naming the reason. It never returns a row it could not derive exactly.
 """
 
 from __future__ import annotations
@@ -35,14 +35,14 @@ from __future__ import annotations
 import time
 import warnings
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import symengine as se
 import torch
 from torch import nn
 
 from hdsc_torch.classk import ClassK
-from hdsc_torch.engines import TowerEvaluation
+from hdsc_torch.engines import TowerEvaluation, TowerSpec
 from hdsc_torch.engines._symbolic.capture import CapturedModel, UnsupportedError, capture
 from hdsc_torch.engines._symbolic.codegen import generate, generate_views
 from hdsc_torch.engines._symbolic.derive import (
@@ -55,10 +55,7 @@ from hdsc_torch.engines._symbolic.derive import (
 from hdsc_torch.engines._symbolic.program import Program, functorch_active
 from hdsc_torch.engines.reference import ReferenceEngine
 
-if TYPE_CHECKING:
-    from hdsc_torch.towers import _Tower
-
-__all__ = ["FastEngine", "FastEngineFallbackWarning"]
+__all__ = ["FastEngine", "FastEngineFallbackWarning", "clear_cache"]
 
 
 class FastEngineFallbackWarning(UserWarning):
@@ -69,8 +66,8 @@ class FastEngineFallbackWarning(UserWarning):
 class _Artefact:
     """What one configuration derives once: the generated programs and what the capture check needs.
 
-    ``rows(x, p)`` returns the L levels, a and the m entries of b, each (B,); ``rows_lie(x, p)`` returns the
-    same followed by the P·m entries of L_Gφ_p (row-major) and the P norms ‖∇φ_p‖. ``model(x, [])`` returns
+    `rows(x, p)` returns the L levels, a and the m entries of b, each (B,); `rows_lie(x, p)` returns the
+    same followed by the P·m entries of L_Gφ_p (row-major) and the P norms ‖∇φ_p‖. `model(x, [])` returns
     the captured f (n), G (n·m), Σ (n·w) and root, for the capture check.
     """
 
@@ -86,20 +83,20 @@ class _Artefact:
 _CACHE: dict[tuple, _Artefact] = {}
 
 
-def _clear_cache() -> None:
-    """Forget every derived artefact (the benchmarks use it to time the set-up)."""
+def clear_cache() -> None:
+    """Forget every derived artefact (`hdsc_torch.engines.clear_cache`; the benchmarks time the set-up)."""
     _CACHE.clear()
 
 
 class FastEngine:
     """Symbolically derived, generated-code evaluation of a barrier or Lyapunov tower (module docstring).
 
-    The set-up (capture, derivation, code generation) runs on the first :meth:`evaluate`, on the device and
+    The set-up (capture, derivation, code generation) runs on the first `evaluate`, on the device and
     dtype of that call's state, and again only if the system's attributes or the root module's tensors
     change; every other call runs the generated code.
     """
 
-    def __init__(self, tower: _Tower):
+    def __init__(self, tower: TowerSpec):
         self.tower = tower
         self._artefact: _Artefact | None = None
         self._fallback_reason: str | None = None
@@ -109,7 +106,7 @@ class FastEngine:
         self._setup_seconds: dict[str, float] = {}  # capture / derive / codegen / check, for the benchmarks
 
     def evaluate(self, x: torch.Tensor, with_lie: bool) -> TowerEvaluation:
-        """Levels (B, L), top row a (B,), b (B, m); with ``with_lie`` also L_Gφ_p (B, P, m), ‖∇φ_p‖ (B, P)."""
+        """Levels (B, L), top row a (B,), b (B, m); with `with_lie` also L_Gφ_p (B, P, m), ‖∇φ_p‖ (B, P)."""
         token = _state_token(self.tower)
         if token != self._token:  # first call, or what the capture baked in has changed
             if functorch_active():  # the set-up checks need real tensors: this call goes to the reference
@@ -166,16 +163,15 @@ class FastEngine:
     def _build(self, x: torch.Tensor) -> _Artefact:
         tower, system = self.tower, self.tower.system
         families = [_family(alpha, i) for i, (_, alpha) in enumerate(tower.steps())]
-        root_module = getattr(tower, "root_module", None)
-        if isinstance(root_module, nn.Module):
-            trainable = [name for name, p in root_module.named_parameters() if p.requires_grad]
+        if isinstance(tower.function, nn.Module):
+            trainable = [name for name, p in tower.function.named_parameters() if p.requires_grad]
             if trainable:
                 raise UnsupportedError(
                     "the root function is an nn.Module with trainable parameters "
                     f"({', '.join(trainable[:4])}); they would be baked in as constants and lose their "
                     "gradients"
                 )
-        decay = float(getattr(tower, "decay", 0.0))
+        decay = float(tower.decay)
         t0 = time.perf_counter()
         model = capture(
             system.dynamics,
@@ -209,7 +205,7 @@ class FastEngine:
         return art
 
     def _parameters(self) -> list[torch.Tensor]:
-        """The inputs ``p`` of the generated code, in :func:`parameter_symbols` order (0-d tensors)."""
+        """The inputs `p` of the generated code, in `parameter_symbols` order (0-d tensors)."""
         steps = self.tower.steps()
         params = [weight for weight, _ in steps]
         for _, alpha in steps:
@@ -278,14 +274,13 @@ def _config(system: Any) -> str | None:
         return None
 
 
-def _state_token(tower: _Tower) -> tuple:
+def _state_token(tower: TowerSpec) -> tuple:
     """A cheap snapshot of what the captured graph baked in: the system's attributes and the root module's
     tensors (identity and in-place version). A change triggers a fresh set-up."""
     items: list[Any] = [("system", id(tower.system))]
     items += [(k, _token(v)) for k, v in sorted(vars(tower.system).items())]
-    root_module = getattr(tower, "root_module", None)
-    if isinstance(root_module, nn.Module):
-        items.append(("root", _token(root_module)))
+    if isinstance(tower.function, nn.Module):
+        items.append(("root", _token(tower.function)))
     return tuple(items)
 
 
@@ -304,7 +299,7 @@ def _token(v: Any) -> Any:
     return ("object", id(v))
 
 
-def _check_capture(art: _Artefact, system: Any, tower: _Tower, x: torch.Tensor) -> None:
+def _check_capture(art: _Artefact, system: Any, tower: TowerSpec, x: torch.Tensor) -> None:
     """Compare the captured f, G, Σ and root with the user's functions at real states (≥ 2 distinct rows, so
     that samples interacting show up), and check that they are tracked by autograd where they depend on x.
 

@@ -1,27 +1,22 @@
 """The reference engine: the tower exactly as defined, by nested autograd.
 
-Every level applies :func:`hdsc_torch.ito.ito_terms` to the *function* x ↦ γ_i/ψ_i(x) — no chain rule, no
+Every level applies `hdsc_torch.ito.ito_terms` to the *function* x ↦ γ_i/ψ_i(x) — no chain rule, no
 simplification — so this engine is the test oracle of faster ones. Its cost grows about tenfold per level
-(DESIGN section 3): use it for checking, not for rollouts.
+(`docs/theory.md`, engines): use it for checking, not for rollouts.
 """
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
-
 import torch
 
-from hdsc_torch.engines import TowerEvaluation
+from hdsc_torch.engines import TowerEvaluation, TowerSpec
 from hdsc_torch.ito import ito_terms
-
-if TYPE_CHECKING:
-    from hdsc_torch.towers import _Tower
 
 
 class ReferenceEngine:
     """Nested-autograd evaluation of a barrier or Lyapunov tower."""
 
-    def __init__(self, tower: _Tower):
+    def __init__(self, tower: TowerSpec):
         self.tower = tower
 
     def evaluate(self, x: torch.Tensor, with_lie: bool) -> TowerEvaluation:

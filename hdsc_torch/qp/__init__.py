@@ -1,6 +1,6 @@
 """# `hdsc_torch.qp` — batched, differentiable, small convex QPs
 
-The safety layer of `hdsc_torch` solves, per state of a batch, the quadratic program (DESIGN §2.5)
+The safety layer of `hdsc_torch` solves, per state of a batch, the quadratic program (`docs/theory.md` §5)
 
     min_{u, δ}  ½ (u − u_ref)ᵀ Q_u (u − u_ref) + ½ p δ²
     s.t.        a_k + b_kᵀ u ≥ 0                 (one hard row per barrier)
@@ -19,7 +19,7 @@ which, with `z = (u, δ) ∈ ℝⁿ` (`n = m + 1`), is an instance of the generi
 | `G`      | `(B, k, n)` or `(k, n)`  | constraint rows, `k ≥ 0`                              |
 | `h`      | `(B, k)`                 | right-hand sides                                     |
 
-The answer is a :class:`QPSolution`:
+The answer is a `QPSolution`:
 
 | field           | shape    | meaning                                                                 |
 |-----------------|----------|-------------------------------------------------------------------------|
@@ -59,6 +59,9 @@ sample with `feasible = False`, `z` has no meaning and carries zero gradient.
 Inputs of any floating dtype and device are accepted (all four alike); results come back in that dtype
 and on that device. The active-set selection always runs in float64.
 
+`hdsc_torch.qp.testing` generates instances shaped like the safety QP and solves them with quadprog, the
+trusted reference of the tests and benchmarks.
+
 ## Example
 
     >>> import torch
@@ -78,11 +81,13 @@ from typing import Literal
 
 from torch import Tensor
 
+from hdsc_torch._config import check_option
+
 from ._common import QPSolution, validate
-from ._exact import ENUMERATION_MAX_SETS, count_candidate_sets, solve_exact
+from ._exact import ENUMERATION_MAX_SETS, Method, count_candidate_sets, solve_exact
 from ._qpth import solve_qpth
 
-__all__ = ["ENUMERATION_MAX_SETS", "QPSolution", "count_candidate_sets", "solve"]
+__all__ = ["ENUMERATION_MAX_SETS", "Backend", "Method", "QPSolution", "count_candidate_sets", "solve"]
 
 Backend = Literal["exact", "qpth"]
 
@@ -94,7 +99,7 @@ def solve(
     h: Tensor,
     backend: Backend = "exact",
     *,
-    method: Literal["auto", "enumerate", "dual"] = "auto",
+    method: Method = "auto",
     rtol: float = 1e-9,
     compile: bool = False,
     max_iter: int | None = None,
@@ -123,16 +128,15 @@ def solve(
             `cert_tol (1 + ‖z*‖_∞)` of a verified KKT point `z*`.
 
     Returns:
-        A :class:`QPSolution` whose tensors have the dtype and device of the inputs.
+        A `QPSolution` whose tensors have the dtype and device of the inputs.
 
     Raises:
         TypeError: an argument is not a tensor.
         ValueError: a shape, dtype or device mismatch, a non-finite entry, a `Q` that is not positive
-            definite, or an unknown backend / method; the message names the parameter and gives the
-            expected and the actual value.
+            definite, or an unknown backend / method; the message names the parameter and says what it
+            must be and what it got.
     """
-    if backend not in ("exact", "qpth"):
-        raise ValueError(f"backend: expected 'exact' or 'qpth', got {backend!r}")
+    check_option("backend", backend, Backend)
     p = validate(Q, q, G, h)
     if backend == "exact":
         return solve_exact(p, method=method, rtol=rtol, max_iter=max_iter, compile=compile)

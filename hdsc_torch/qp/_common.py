@@ -22,7 +22,7 @@ __all__ = ["Problem", "QPSolution", "finish", "unconstrained", "validate"]
 
 @dataclass(frozen=True)
 class QPSolution:
-    """The per-sample answer of :func:`hdsc_torch.qp.solve`.
+    """The per-sample answer of `hdsc_torch.qp.solve`.
 
     Attributes:
         z: `(B, n)` the minimiser, in the dtype and on the device of the inputs. Differentiable with respect
@@ -85,26 +85,26 @@ def validate(Q: Tensor, q: Tensor, G: Tensor, h: Tensor) -> Problem:
     """
     for name, t in (("Q", Q), ("q", q), ("G", G), ("h", h)):
         if not isinstance(t, Tensor):
-            raise TypeError(f"{name}: expected a torch.Tensor, got {type(t).__name__}")
+            raise TypeError(f"{name} must be a torch.Tensor, got {type(t).__name__}")
     if not q.is_floating_point():
-        raise ValueError(f"q: expected a floating-point dtype, got {q.dtype}")
+        raise ValueError(f"q must have a floating-point dtype, got {q.dtype}")
     for name, t in (("Q", Q), ("G", G), ("h", h)):
         if t.dtype != q.dtype:
-            raise ValueError(f"{name}: expected dtype {q.dtype} (the dtype of q), got {t.dtype}")
+            raise ValueError(f"{name} must have dtype {q.dtype} (the dtype of q), got {t.dtype}")
         if t.device != q.device:
-            raise ValueError(f"{name}: expected device {q.device} (the device of q), got {t.device}")
+            raise ValueError(f"{name} must be on device {q.device} (the device of q), got {t.device}")
     if q.ndim != 2:
-        raise ValueError(f"q: expected shape (B, n), got {_shape(q)}")
+        raise ValueError(f"q must have shape (B, n), got {_shape(q)}")
     B, n = q.shape
     if n < 1:
-        raise ValueError(f"q: expected shape (B, n) with n >= 1, got {_shape(q)}")
+        raise ValueError(f"q must have shape (B, n) with n >= 1, got {_shape(q)}")
     if _shape(Q) not in ((n, n), (B, n, n)):
-        raise ValueError(f"Q: expected shape ({n}, {n}) or ({B}, {n}, {n}) (n, B from q), got {_shape(Q)}")
+        raise ValueError(f"Q must have shape ({n}, {n}) or ({B}, {n}, {n}) (n, B from q), got {_shape(Q)}")
     if G.ndim not in (2, 3) or G.shape[-1] != n or (G.ndim == 3 and G.shape[0] != B):
-        raise ValueError(f"G: expected shape (k, {n}) or ({B}, k, {n}) (n, B from q), got {_shape(G)}")
+        raise ValueError(f"G must have shape (k, {n}) or ({B}, k, {n}) (n, B from q), got {_shape(G)}")
     k = G.shape[-2]
     if _shape(h) != (B, k):
-        raise ValueError(f"h: expected shape ({B}, {k}) (B from q, k from G), got {_shape(h)}")
+        raise ValueError(f"h must have shape ({B}, {k}) (B from q, k from G), got {_shape(h)}")
     if B > 0:
         finite = torch.stack([torch.isfinite(t).all() for t in (Q, q, G, h)]).tolist()
         for name, t, ok in zip(("Q", "q", "G", "h"), (Q, q, G, h), finite, strict=True):
@@ -113,7 +113,7 @@ def validate(Q: Tensor, q: Tensor, G: Tensor, h: Tensor) -> Problem:
                 if t.ndim == 3 or name in ("q", "h"):
                     bad = ~torch.isfinite(t).reshape(B, -1).all(-1)
                     where = f" at batch indices {bad.nonzero().flatten()[:10].tolist()}"
-                raise ValueError(f"{name}: expected finite entries, found NaN or inf{where}")
+                raise ValueError(f"{name} must be finite, got NaN or inf{where}")
     Qb = Q.expand(B, n, n)
     Qb = 0.5 * (Qb + Qb.mT)
     return Problem(Q=Qb, q=q, G=G.expand(B, k, n), h=h)
@@ -125,8 +125,8 @@ def check_pd(info: Tensor) -> None:
     if bool(bad.any()):
         idx = bad.nonzero().flatten()[:10].tolist()
         raise ValueError(
-            "Q: expected symmetric positive definite matrices, the Cholesky factorisation of "
-            f"½(Q + Qᵀ) failed at batch indices {idx}"
+            "Q must be symmetric positive definite, got a Cholesky factorisation of ½(Q + Qᵀ) that "
+            f"failed at batch indices {idx}"
         )
 
 

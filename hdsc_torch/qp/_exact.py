@@ -80,6 +80,8 @@ from typing import Literal
 import torch
 from torch import Tensor
 
+from hdsc_torch._config import check_option
+
 from ._common import Problem, QPSolution, finish, unconstrained
 from ._rowspace import LAMBDA_RTOL, PIVOT_REL, PIVOT_TOL, RowSpace, masked_cholesky, row_space, verify
 
@@ -549,8 +551,7 @@ def solve_exact(
     compile: bool = False,
 ) -> QPSolution:
     """The exact backend on validated inputs (see the module docstring)."""
-    if method not in ("auto", "enumerate", "dual"):
-        raise ValueError(f"method: expected 'auto', 'enumerate' or 'dual', got {method!r}")
+    check_option("method", method, Method)
     B, n, k = p.B, p.n, p.k
     if k == 0:
         return unconstrained(p)

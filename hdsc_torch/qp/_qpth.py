@@ -43,6 +43,7 @@ It needs `k ≥ 1`; `k = 0` is solved directly.
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import dataclass, field
 
 import torch
 from qpth.qp import QPFunction
@@ -109,6 +110,51 @@ def _zero_where(bad: Tensor) -> Callable[[Tensor], Tensor]:
     return hook
 
 
+@dataclass
+class _Pass:
+    """The qpth calls of one solve and what each certified: the answers kept so far, per sample."""
+
+    rs: RowSpace
+    Q: Tensor
+    q: Tensor
+    G: Tensor
+    h: Tensor
+    fn: QPFunction
+    rtol: float
+    cert_tol: float
+    certified: Tensor  # (B,) bool
+    active: Tensor  # (B, k) bool
+    lam: Tensor  # (B, k)
+    z: Tensor  # (B, n), the kept answers (differentiable where certified)
+    calls: list[tuple[tuple[Tensor, ...], Tensor]] = field(default_factory=list)  # (qpth inputs, used)
+
+    def keep(self, todo: Tensor, z: Tensor, c: Tensor, A: Tensor, lm: Tensor) -> None:
+        """Keep the answers `z` of the samples `todo` where `c` certifies them."""
+        take = todo[c]
+        self.z = self.z.index_copy(0, take, z[c])
+        self.certified[take], self.active[take], self.lam[take] = True, A[c], lm[c]
+
+    def attempt(self, kind: str, todo: Tensor, exact: Verdict | None = None) -> Tensor:
+        """Solve the samples `todo` with one formulation; keep the certified answers. Returns z."""
+        args, back = _formulate(kind, *(t[todo].contiguous() for t in (self.Q, self.q, self.G, self.h)))
+        e = torch.empty(0, dtype=torch.float64, device=self.q.device)
+        y = self.fn(*args, e, e)
+        if y is None:  # qpth returns None when its first KKT factorisation fails (e.g. a zero row)
+            y = torch.full(
+                (todo.numel(), self.q.shape[1]), torch.nan, dtype=torch.float64, device=self.q.device
+            )
+        z = back(y)
+        with torch.no_grad():
+            if exact is None:
+                Gd, hd = self.G.detach()[todo], self.h.detach()[todo]
+                c, A, lm = _certify(self.rs.take(todo), z.detach(), Gd, hd, self.rtol, self.cert_tol)
+            else:
+                c, A, lm = _close_to(exact, z.detach(), self.cert_tol)
+        self.keep(todo, z, c, A, lm)
+        self.calls.append((args, c))
+        return z
+
+
 def solve_qpth(
     p: Problem,
     *,
@@ -122,94 +168,95 @@ def solve_qpth(
     B, n, k = p.B, p.n, p.k
     if k == 0:
         return unconstrained(p)
-    dev, dtype = p.q.device, p.q.dtype
+    dev = p.q.device
     if B == 0:
         none = torch.zeros(0, dtype=torch.bool, device=dev)
         empty = torch.zeros(0, k, dtype=torch.bool, device=dev)
         return finish(p, p.q.new_zeros(0, n), none, p.q.new_zeros(0, k), empty, none)
     with torch.no_grad():
         rs = row_space(p)  # raises ValueError if Q is not positive definite
-    Q = p.Q.to(torch.float64)
-    q = p.q.to(torch.float64)
-    G = p.G.to(torch.float64)
-    h = p.h.to(torch.float64)
-    Gd, hd = G.detach(), h.detach()
-    e = torch.empty(0, dtype=torch.float64, device=dev)
     fn = QPFunction(eps=eps, verbose=-1, notImprovedLim=not_improved_lim, maxIter=max_iter, check_Q_spd=True)
-
-    certified = torch.zeros(B, dtype=torch.bool, device=dev)
-    active = torch.zeros(B, k, dtype=torch.bool, device=dev)
-    lam = torch.zeros(B, k, dtype=torch.float64, device=dev)
-    z_out = torch.zeros(B, n, dtype=torch.float64, device=dev)
-    calls: list[tuple[tuple[Tensor, ...], Tensor]] = []  # (qpth inputs, samples taken from this call)
-
-    def keep(todo: Tensor, z: Tensor, c: Tensor, A: Tensor, lm: Tensor) -> None:
-        nonlocal z_out
-        take = todo[c]
-        z_out = z_out.index_copy(0, take, z[c])
-        certified[take], active[take], lam[take] = True, A[c], lm[c]
-
-    def attempt(kind: str, todo: Tensor, exact: Verdict | None = None) -> Tensor:
-        """Solve the samples `todo` with one formulation; keep the certified answers. Returns z."""
-        args, back = _formulate(kind, *(t[todo].contiguous() for t in (Q, q, G, h)))
-        y = fn(*args, e, e)
-        if y is None:  # qpth returns None when its first KKT factorisation fails (e.g. a zero row)
-            y = torch.full((todo.numel(), n), torch.nan, dtype=torch.float64, device=dev)
-        z = back(y)
-        with torch.no_grad():
-            if exact is None:
-                c, A, lm = _certify(rs.take(todo), z.detach(), Gd[todo], hd[todo], rtol, cert_tol)
-            else:
-                c, A, lm = _close_to(exact, z.detach(), cert_tol)
-        keep(todo, z, c, A, lm)
-        calls.append((args, c))
-        return z
-
-    first_z = attempt(_FORMULATIONS[0], torch.arange(B, device=dev))
-    feasible = torch.ones(B, dtype=torch.bool, device=dev)
-    fallback = torch.zeros(B, n, dtype=torch.float64, device=dev)  # finite z of samples never certified
-    todo = (~certified).nonzero().squeeze(-1)
-    if todo.numel() > 0:
-        # One infeasible sample poisons qpth's whole batch (its step length is a batch-wide maximum, so a
-        # diverging sample's NaN reaches every sample). The uncertified samples are solved by the exact
-        # backend's selection: infeasible ones are flagged and not retried; for the others its verified
-        # solution is the reference the answers are certified against (rows that are dependent, e.g.
-        # duplicated, defeat the near-active-set certificate but not this one).
-        with torch.no_grad():
-            sub = rs.take(todo)
-            idx, mask, f_sub, o_sub = select_active_set(sub, Gd[todo], rtol=rtol)
-            A_sub = torch.zeros(todo.numel(), k, dtype=torch.int64, device=dev)
-            A_sub = A_sub.scatter_add_(1, idx, mask.to(torch.int64)) > 0
-            exact = verify(sub, A_sub, rtol)
-            exact = Verdict(exact.valid & o_sub, exact.primal_feasible, exact.lam, exact.z)
-            c, A, lm = _close_to(exact, first_z.detach()[todo], cert_tol)
-            fallback[todo] = torch.where(f_sub.unsqueeze(-1), exact.z, sub.z0)
-        keep(todo, first_z[todo], c, A, lm)
-        calls[0] = (calls[0][0], calls[0][1].index_fill(0, todo[c], True))
-        feasible[todo] = f_sub
-        retry = f_sub & ~c
-        todo, exact = todo[retry], _take_verdict(exact, retry)
-        for kind in _FORMULATIONS[1:]:
-            if todo.numel() == 0:
-                break
-            attempt(kind, todo, exact)
-            left = ~certified[todo]
-            todo, exact = todo[left], _take_verdict(exact, left)
-    # Samples never certified keep qpth's first answer where it is finite, else the fallback point.
-    with torch.no_grad():
-        rest = ~certified
-        finite = torch.isfinite(first_z.detach()).all(-1)
-        use_first = rest & finite & feasible
-        zf = torch.where(finite.unsqueeze(-1), first_z.detach(), fallback)
-        slack = (Gd @ zf.unsqueeze(-1)).squeeze(-1) - hd
-        near = slack * rs.s >= -10.0 * cert_tol * (rs.z0n.unsqueeze(-1) + rs.habs)
-        active = torch.where(rest.unsqueeze(-1), near & use_first.unsqueeze(-1), active)
-    z_out = torch.where(use_first.unsqueeze(-1), first_z, z_out)
-    z_out = torch.where((rest & ~use_first).unsqueeze(-1), zf, z_out)
+    f64 = {"dtype": torch.float64, "device": dev}
+    run = _Pass(
+        rs,
+        *(t.to(torch.float64) for t in (p.Q, p.q, p.G, p.h)),
+        fn,
+        rtol,
+        cert_tol,
+        certified=torch.zeros(B, dtype=torch.bool, device=dev),
+        active=torch.zeros(B, k, dtype=torch.bool, device=dev),
+        lam=torch.zeros(B, k, **f64),
+        z=torch.zeros(B, n, **f64),
+    )
+    first_z = run.attempt(_FORMULATIONS[0], torch.arange(B, device=dev))
+    feasible, fallback = _screen_and_retry(run, first_z)
+    z_out, active, use_first = _settle_uncertified(run, first_z, feasible, fallback)
     # Zero every gradient qpth returns for a sample whose answer is not used.
-    calls[0] = (calls[0][0], calls[0][1] | use_first)
-    for args, used in calls:
+    run.calls[0] = (run.calls[0][0], run.calls[0][1] | use_first)
+    for args, used in run.calls:
         for t in args:
             if t.requires_grad:
                 t.register_hook(_zero_where(~used))
-    return finish(p, z_out.to(dtype), feasible, lam.to(dtype), active, certified)
+    return finish(p, z_out.to(p.q.dtype), feasible, run.lam.to(p.q.dtype), active, run.certified)
+
+
+def _screen_and_retry(run: _Pass, first_z: Tensor) -> tuple[Tensor, Tensor]:
+    """Classify the samples qpth's first pass left uncertified; retry the feasible ones on rescaled problems.
+
+    One infeasible sample poisons qpth's whole batch (its step length is a batch-wide maximum, so a
+    diverging sample's NaN reaches every sample). The uncertified samples are solved by the exact backend's
+    selection: infeasible ones are flagged and not retried; for the others its verified solution is the
+    reference the answers are certified against (rows that are dependent, e.g. duplicated, defeat the
+    near-active-set certificate but not this one). Returns `feasible (B,)` and, for samples never
+    certified, a finite fallback point `(B, n)`.
+    """
+    B, n = first_z.shape
+    dev = first_z.device
+    feasible = torch.ones(B, dtype=torch.bool, device=dev)
+    fallback = torch.zeros(B, n, dtype=torch.float64, device=dev)
+    todo = (~run.certified).nonzero().squeeze(-1)
+    if todo.numel() == 0:
+        return feasible, fallback
+    k = run.G.shape[1]
+    with torch.no_grad():
+        sub = run.rs.take(todo)
+        idx, mask, f_sub, o_sub = select_active_set(sub, run.G.detach()[todo], rtol=run.rtol)
+        A_sub = torch.zeros(todo.numel(), k, dtype=torch.int64, device=dev)
+        A_sub = A_sub.scatter_add_(1, idx, mask.to(torch.int64)) > 0
+        exact = verify(sub, A_sub, run.rtol)
+        exact = Verdict(exact.valid & o_sub, exact.primal_feasible, exact.lam, exact.z)
+        c, A, lm = _close_to(exact, first_z.detach()[todo], run.cert_tol)
+        fallback[todo] = torch.where(f_sub.unsqueeze(-1), exact.z, sub.z0)
+    run.keep(todo, first_z[todo], c, A, lm)
+    run.calls[0] = (run.calls[0][0], run.calls[0][1].index_fill(0, todo[c], True))
+    feasible[todo] = f_sub
+    retry = f_sub & ~c
+    todo, exact = todo[retry], _take_verdict(exact, retry)
+    for kind in _FORMULATIONS[1:]:
+        if todo.numel() == 0:
+            break
+        run.attempt(kind, todo, exact)
+        left = ~run.certified[todo]
+        todo, exact = todo[left], _take_verdict(exact, left)
+    return feasible, fallback
+
+
+def _settle_uncertified(
+    run: _Pass, first_z: Tensor, feasible: Tensor, fallback: Tensor
+) -> tuple[Tensor, Tensor, Tensor]:
+    """Samples never certified keep qpth's first answer where it is finite, else the fallback point.
+
+    Returns `z (B, n)`, `active (B, k)` and `use_first (B,)` (the samples answered by the first pass).
+    """
+    rs = run.rs
+    with torch.no_grad():
+        rest = ~run.certified
+        finite = torch.isfinite(first_z.detach()).all(-1)
+        use_first = rest & finite & feasible
+        zf = torch.where(finite.unsqueeze(-1), first_z.detach(), fallback)
+        slack = (run.G.detach() @ zf.unsqueeze(-1)).squeeze(-1) - run.h.detach()
+        near = slack * rs.s >= -10.0 * run.cert_tol * (rs.z0n.unsqueeze(-1) + rs.habs)
+        active = torch.where(rest.unsqueeze(-1), near & use_first.unsqueeze(-1), run.active)
+    z_out = torch.where(use_first.unsqueeze(-1), first_z, run.z)
+    z_out = torch.where((rest & ~use_first).unsqueeze(-1), zf, z_out)
+    return z_out, active, use_first

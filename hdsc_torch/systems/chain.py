@@ -15,11 +15,10 @@ from hdsc_torch.systems.base import ControlAffineSDE
 
 
 class ChainOfIntegrators(ControlAffineSDE):
-    """``x⁽ᵒʳᵈᵉʳ⁾ = u`` with noise ``(σ + ρ x₀²) dW`` on the last state, order 1 … 8."""
+    """`x⁽ᵒʳᵈᵉʳ⁾ = u` with noise `(σ + ρ x₀²) dW` on the last state, order 1 … 8."""
 
     control_dim = 1
     noise_dim = 1
-    state_dim = 1  # replaced per instance below
 
     def __init__(
         self,
@@ -33,7 +32,7 @@ class ChainOfIntegrators(ControlAffineSDE):
         if not isinstance(order, int) or not 1 <= order <= 8:
             raise ValueError(f"order must be an int in 1 … 8, got {order!r}")
         self.order = order
-        self.state_dim = order
+        self.state_dim = order  # n depends on the instance: set before the base class checks it
         self.state_names = tuple(f"x_d{i}" for i in range(order))
         super().__init__(u_lo=u_lo, u_hi=u_hi)
         if sigma < 0:

@@ -1,4 +1,4 @@
-"""The paper's two-link pendulum with elastic actuators (DESIGN section 2.7, typo 3 of 2.6 fixed).
+"""The paper's two-link pendulum with elastic actuators (paper §VI; `docs/theory.md` §9.3 fixes its typo).
 
 State x = [θ₁, θ₂, θ₁ᵐ, θ₂ᵐ, θ̇₁, θ̇₂, θ̇₁ᵐ, θ̇₂ᵐ] (link angles, motor angles, their rates), control u = [τ₁, τ₂]
 (motor torques). Each link is driven by its motor through a spring of stiffness k:
@@ -14,13 +14,15 @@ J₁ = 1.0, J₂ = 0.5 (J₁ > J₂), and, as in a public reproduction of the la
 
 from __future__ import annotations
 
+import math
+
 import torch
 
 from hdsc_torch.systems.base import ControlAffineSDE
 
 
 class ElasticTwoLink(ControlAffineSDE):
-    """Two decoupled links, each driven through a series-elastic actuator; noise ``Σ = σ G``."""
+    """Two decoupled links, each driven through a series-elastic actuator; noise `Σ = σ G`."""
 
     state_dim = 8
     control_dim = 2
@@ -60,6 +62,15 @@ class ElasticTwoLink(ControlAffineSDE):
         ddth1m = k * (th1 - th1m) / self.Jm
         ddth2m = k * (th2 - th2m) / self.Jm
         return torch.stack([dth1, dth2, dth1m, dth2m, ddth1, ddth2, ddth1m, ddth2m], dim=1)
+
+    def max_step(self) -> float:
+        """0.1 / ω_max, ω_max = √(k (1/Jm + 1/min(J1, J2))) the fastest spring–motor mode.
+
+        That mode is lightly damped (ω ≈ 35 rad/s with the defaults; explicit Euler at Δt = 0.01, ωΔt = 0.35,
+        diverges). At ωh = 0.1 classical RK4 loses about 1e−7 of the mode's phase per step.
+        """
+        stiffest = 1.0 / self.Jm + 1.0 / min(self.J1, self.J2)
+        return 0.1 / math.sqrt(self.k * stiffest)
 
     def G(self, x: torch.Tensor) -> torch.Tensor:
         G = x.new_zeros(x.shape[0], 8, 2)

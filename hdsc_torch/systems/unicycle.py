@@ -1,4 +1,4 @@
-"""The paper's 2-D car (DESIGN section 2.7): a unicycle steered through its heading rate.
+"""The paper's 2-D car (paper §VI): a unicycle steered through its heading rate.
 
 State x = [x, y, θ, v], control u = [u_θ, u_v]:
 
@@ -16,7 +16,7 @@ from hdsc_torch.systems.base import ControlAffineSDE
 
 
 class Unicycle(ControlAffineSDE):
-    """2-D car ``[x, y, θ, v]`` with controls ``[u_θ, u_v]``; noise ``Σ = σ G``."""
+    """2-D car `[x, y, θ, v]` with controls `[u_θ, u_v]`; noise `Σ = σ G`."""
 
     state_dim = 4
     control_dim = 2

@@ -1,7 +1,7 @@
 """Symbolic machinery of the fast tower engine (private).
 
-- :mod:`.capture` — trace f, G, Σ and the root function once (``make_fx``) and translate the aten graph into
+- `.capture` — trace f, G, Σ and the root function once (`make_fx`) and translate the aten graph into
   symengine expressions of the per-sample state symbols x_0 … x_{n−1};
-- :mod:`.derive` — the tower's levels and top row by the exact Itô chain rule, gains as symbols;
-- :mod:`.codegen` — common-subexpression elimination and emission of elementwise torch code.
+- `.derive` — the tower's levels and top row by the exact Itô chain rule, gains as symbols;
+- `.codegen` — common-subexpression elimination and emission of elementwise torch code.
 """

@@ -1,9 +1,9 @@
 """Capture: the user's plain-torch f, G, Σ and h (or V_0) as symengine expressions of one sample.
 
-The functions are traced once with ``make_fx`` (symbolic batch size, functionalized so that in-place
-assignments such as ``G[:, 2, 0] = 1.0`` become pure ``select_scatter``/``slice_scatter`` ops). The aten graph
+The functions are traced once with `make_fx` (symbolic batch size, functionalized so that in-place
+assignments such as `G[:, 2, 0] = 1.0` become pure `select_scatter`/`slice_scatter` ops). The aten graph
 is then *interpreted* on symbolic data: every tensor is a numpy object array whose entries are symengine
-expressions, with batch size 1, and the input is the row ``[x_0 … x_{n−1}]`` of state symbols. Because the
+expressions, with batch size 1, and the input is the row `[x_0 … x_{n−1}]` of state symbols. Because the
 samples of a batch must not interact (the system contract), one symbolic row describes every row.
 
 | graph value                    | represented as                                                        |
@@ -11,15 +11,15 @@ samples of a batch must not interact (the system contract), one symbolic row des
 | floating tensor (B, d1, …)     | object array (1, d1, …) of symengine expressions                      |
 | integer tensor (indices)       | object array of Python ints                                           |
 | SymInt (the batch size)        | the int 1                                                             |
-| Python float constant          | the *exact* rational it stands for (``float.as_integer_ratio``)       |
+| Python float constant          | the *exact* rational it stands for (`float.as_integer_ratio`)       |
 
-Anything the interpreter does not know — an op outside the table of :data:`_HANDLERS`, a comparison or
-``where`` (data-dependent), ``detach`` (it cuts derivatives the tower needs), a captured tensor that requires
-grad, data-dependent control flow while tracing — raises :class:`UnsupportedError`, whose message names the
+Anything the interpreter does not know — an op outside the table of `_HANDLERS`, a comparison or
+`where` (data-dependent), `detach` (it cuts derivatives the tower needs), a captured tensor that requires
+grad, data-dependent control flow while tracing — raises `UnsupportedError`, whose message names the
 reason; the engine then falls back to the reference.
 
 Capture is exact by construction where it succeeds, and the engine still checks it once per tower against
-the user's functions on real states (``_check_capture`` in :mod:`hdsc_torch.engines.fast`).
+the user's functions on real states (`_check_capture` in `hdsc_torch.engines.fast`).
 """
 
 from __future__ import annotations
@@ -81,7 +81,7 @@ def capture(
     dtype: torch.dtype,
     device: torch.device,
 ) -> CapturedModel:
-    """Trace ``x ↦ (f, G, Σ, root)`` and translate it; raises :class:`UnsupportedError`."""
+    """Trace `x ↦ (f, G, Σ, root)` and translate it; raises `UnsupportedError`."""
 
     def whole(x: torch.Tensor) -> tuple[torch.Tensor, ...]:
         f, G, Sigma = dynamics(x)
@@ -116,7 +116,7 @@ def capture(
 def trace(
     fn: Callable[[torch.Tensor], Any], n: int, dtype: torch.dtype, device: torch.device
 ) -> torch.fx.GraphModule:
-    """``make_fx`` of the functionalized ``fn`` on a fake (B, n) batch with a symbolic batch size B."""
+    """`make_fx` of the functionalized `fn` on a fake (B, n) batch with a symbolic batch size B."""
 
     def traced(x: torch.Tensor) -> Any:  # a plain one-argument function: make_fx reads the signature
         return fn(x)

@@ -1,9 +1,9 @@
 """Code generation: symengine expressions → a straight-line program of elementwise torch ops.
 
-The outputs are first reduced with common-subexpression elimination (``symengine.cse``); the reduced DAG is
-then written as a program (:mod:`.program`): one instruction per compound node, each node once, an
+The outputs are first reduced with common-subexpression elimination (`symengine.cse`); the reduced DAG is
+then written as a program (`.program`): one instruction per compound node, each node once, an
 identical instruction once (value numbering); sums with their shared factors pulled out, and products of
-two factors fused into the sum that uses them (``torch.addcmul``/``addcdiv``). For the unicycle's obstacle
+two factors fused into the sum that uses them (`torch.addcmul`/`addcdiv`). For the unicycle's obstacle
 barrier with r_b = 2 the forward code begins
 
 ```python
@@ -20,10 +20,10 @@ def tower_rows(x, p):
     ...
 ```
 
-and the same program printed in reverse is its backward. Only arithmetic, ``**`` and ``torch.<elementwise>``
-calls are written, so the code follows the dtype and device of ``x`` and ``p``. Constants are written as
-Python floats (``repr``, an exact round trip). The source is produced from expression trees by this package
-alone and compiled with ``compile``/``exec`` in a namespace holding only ``torch``.
+and the same program printed in reverse is its backward. Only arithmetic, `**` and `torch.<elementwise>`
+calls are written, so the code follows the dtype and device of `x` and `p`. Constants are written as
+Python floats (`repr`, an exact round trip). The source is produced from expression trees by this package
+alone and compiled with `compile`/`exec` in a namespace holding only `torch`.
 """
 
 from __future__ import annotations
@@ -37,7 +37,7 @@ import symengine as se
 from hdsc_torch.engines._symbolic.capture import UnsupportedError
 from hdsc_torch.engines._symbolic.program import Instr, Program, compile_program, is_name
 
-#: symengine functions with a one-argument instruction of the same name (see :mod:`.program`)
+#: symengine functions with a one-argument instruction of the same name (see `.program`)
 _FUNCTIONS = {"sin", "cos", "tan", "log", "tanh", "sinh", "cosh", "asin", "acos", "atan", "erf"}
 
 
@@ -47,12 +47,12 @@ def generate(
     states: Sequence[se.Symbol],
     params: Sequence[se.Symbol],
 ) -> Program:
-    """Compile ``outputs`` (expressions of ``states`` and ``params``) into ``name(x, p)``.
+    """Compile `outputs` (expressions of `states` and `params`) into `name(x, p)`.
 
     Args:
         outputs: K expressions; the function returns K tensors of shape (B,) (constants are broadcast).
-        states: the n state symbols; ``x`` is (B, n) with column k ↔ ``states[k]``.
-        params: the parameter symbols; ``p`` is a sequence of 0-d tensors in this order.
+        states: the n state symbols; `x` is (B, n) with column k ↔ `states[k]`.
+        params: the parameter symbols; `p` is a sequence of 0-d tensors in this order.
     """
     return generate_views({name: range(len(outputs))}, outputs, states, params)[name]
 
@@ -106,7 +106,7 @@ class _Writer:
     Sums are written with their common factors pulled out (greedily, the most shared factor first):
     x·a + x·b − x·c becomes x·(a + b − c), two multiplications fewer. The terms of a reduced sum are used once
     (cse has extracted every repeated subexpression), so this never duplicates work. A product of two factors
-    is fused into the sum that uses it (``addcmul``/``addcdiv``), an identical instruction is written once
+    is fused into the sum that uses it (`addcmul`/`addcdiv`), an identical instruction is written once
     (value numbering), and symbol-free nodes (√2, 1/√π) become literals.
     """
 
@@ -117,7 +117,7 @@ class _Writer:
         self.constants: dict[se.Basic, float] = {}
 
     def value(self, expr: se.Basic) -> str:
-        """A name or a float literal for ``expr``, writing the instructions it needs first."""
+        """A name or a float literal for `expr`, writing the instructions it needs first."""
         stack: list[tuple[se.Basic, bool]] = [(expr, False)]
         while stack:
             node, ready = stack.pop()
@@ -137,7 +137,7 @@ class _Writer:
         return self._atom(expr)
 
     def emit(self, op: str, *args: str, c: float = 1.0, unique: bool = False) -> str:
-        """Append ``t = op(args; c)`` (or reuse an identical earlier instruction) and return t.
+        """Append `t = op(args; c)` (or reuse an identical earlier instruction) and return t.
 
         An instruction whose operands are all numbers is evaluated here instead (constant folding), so that
         no temporary ever holds a Python float where a tensor is expected.
@@ -153,7 +153,7 @@ class _Writer:
         return out
 
     def _tensor(self, v: str) -> str:
-        """A name for ``v``: literals become a broadcast tensor (for ops that need a tensor operand)."""
+        """A name for `v`: literals become a broadcast tensor (for ops that need a tensor operand)."""
         return v if is_name(v) else self.emit("bcast", v, "x0")
 
     def _constant(self, e: se.Basic) -> float | None:
@@ -217,7 +217,7 @@ class _Writer:
         return coeff, tuple(factors)
 
     def _power(self, name: str, k: float) -> str:
-        """``name ** k`` for a numeric k > 0."""
+        """`name ** k` for a numeric k > 0."""
         if k == 1:
             return name
         if k == 0.5:
@@ -279,7 +279,7 @@ class _Writer:
 
     def _accumulate(self, acc: str, c: float, factors: tuple[tuple[str, float], ...]) -> str:
         """acc + c · Π base ** k in as few ops as possible: a product of two factors and its coefficient are
-        fused into the addition (``addcmul``/``addcdiv``)."""
+        fused into the addition (`addcmul`/`addcdiv`)."""
         if len(factors) == 1 and factors[0][1] == 2.0:  # c·b²: b·b fused, no power of its own
             return self.emit("addcmul", acc, factors[0][0], factors[0][0], c=c)
         num = [self._power(b, k) for b, k in factors if k > 0]
@@ -326,7 +326,7 @@ def _numeric_exponent(e: se.Pow) -> float | None:
 
 
 def _children(e: se.Basic) -> list[se.Basic]:
-    """The nodes whose names the rendering of ``e`` refers to (sums and products see through to bases)."""
+    """The nodes whose names the rendering of `e` refers to (sums and products see through to bases)."""
     if isinstance(e, se.Add):
         return [c for term in e.args if not isinstance(term, se.Number) for c in _children_of_product(term)]
     if isinstance(e, se.Mul):

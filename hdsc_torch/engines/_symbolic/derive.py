@@ -1,14 +1,14 @@
 """Derivation: a tower's levels and top row as symengine expressions, by the exact Itô chain rule.
 
 For one sample with state symbols x = (x_0 … x_{n−1}), drift f, control matrix G and diffusion Σ (all
-expressions of x, from :mod:`.capture`), the generator of a C² function φ splits into
+expressions of x, from `.capture`), the generator of a C² function φ splits into
 
     𝓛_0 φ = Σ_k ∂_kφ f_k + ½ Σ_j Σ_{k,l} Σ_kj Σ_lj ∂_k∂_l φ,      L_G φ = (Σ_k ∂_kφ G_kc)_c,
     q(φ)  = ‖∇φᵀΣ‖² = Σ_j (Σ_k ∂_kφ Σ_kj)².
 
 Only the nonzero entries of f and Σ enter, and the Hessian is formed only on the support of Σ's columns
 (a symmetric pair of indices is differentiated once). The reciprocal step is never differentiated as 1/ψ:
-DESIGN 2.2 gives it exactly,
+`docs/theory.md` §2 gives it exactly,
 
     𝓛_u(γ/ψ) = −γ 𝓛_uψ/ψ² + γ q(ψ)/ψ³,
 
@@ -54,7 +54,7 @@ class TowerDerivation:
 
     Attributes:
         params: the parameter symbols in input order: the weights w_0 … w_{S−1}, then the gains of step 0,
-            step 1, … (each in ``gain_names`` order), then d for a Lyapunov tower.
+            step 1, … (each in `gain_names` order), then d for a Lyapunov tower.
         levels: L expressions (ψ_0 … ψ_{r−1} or χ_1 … χ_{r−1}).
         a: the top row's u-free part.
         b: m expressions, the top row's u-coefficients.
@@ -159,7 +159,9 @@ def derive(
         raise UnsupportedError(f"unknown tower kind {kind!r}")
     if len(families) == 0:
         raise UnsupportedError("a tower without reciprocal steps")
-    for i, fam in enumerate(families):  # ψ_{i+1} = α_i(ψ_i) + w_i 𝓛_0ψ_i/ψ_i² − w_i q(ψ_i)/ψ_i³ (DESIGN 2.2)
+    for i, fam in enumerate(
+        families
+    ):  # ψ_{i+1} = α_i(ψ_i) + w_i 𝓛_0ψ_i/ψ_i² − w_i q(ψ_i)/ψ_i³ (docs/theory.md §2)
         grad, L0, LG, q = gen.parts(current)
         record(grad, LG)
         alpha = class_k_formula(fam, current, gains[i])

@@ -1,33 +1,33 @@
 """Straight-line programs of elementwise torch ops, printed forward and in reverse (adjoint) mode.
 
-A program is a list of instructions ``out = op(args; c)`` over named values — the state columns ``x_k``
-(B,), the parameters ``p_i`` (0-d), temporaries ``t_j`` — and Python float literals. Each instruction is
+A program is a list of instructions `out = op(args; c)` over named values — the state columns `x_k`
+(B,), the parameters `p_i` (0-d), temporaries `t_j` — and Python float literals. Each instruction is
 one torch op:
 
 | op           | forward                        | adjoint contributions (ḡ = adjoint of out)           |
 |--------------|--------------------------------|------------------------------------------------------|
-| ``mul``      | a · b                          | ā += ḡ b,  b̄ += ḡ a                                 |
-| ``div``      | a / b                          | ā += ḡ / b,  b̄ −= ḡ out / b                         |
-| ``add/sub``  | a ± b                          | ā += ḡ,  b̄ ±= ḡ                                     |
-| ``scale``    | c a  (``neg``: c = −1)         | ā += c ḡ                                             |
-| ``addc``     | a + c                          | ā += ḡ                                               |
-| ``rsubc``    | c − a                          | ā −= ḡ                                               |
-| ``rdivc``    | c / a                          | ā −= ḡ out / a                                       |
-| ``addcmul``  | s + c a b                      | s̄ += ḡ,  ā += c ḡ b,  b̄ += c ḡ a                   |
-| ``addcdiv``  | s + c a / b                    | s̄ += ḡ,  ā += c ḡ / b,  b̄ −= c ḡ a / b²            |
-| ``axpy``     | s + c a                        | s̄ += ḡ,  ā += c ḡ                                   |
-| ``pow``      | a ** c                         | ā += c ḡ a^(c−1)                                     |
-| ``powt``     | a ** b  (``rpowc``: c ** a)    | ā += ḡ b a^(b−1),  b̄ += ḡ out log a                 |
-| ``atan2``    | atan2(a, b)                    | ā += ḡ b / (a² + b²),  b̄ −= ḡ a / (a² + b²)         |
-| ``sqrt``, ``rsqrt``, ``exp``, ``log``, ``sin``, … | f(a) | ā += ḡ f′(a)                             |
-| ``bcast``    | zeros_like(x_0) + a            | ā += ḡ (a constant or parameter-only output)         |
-| ``clone``    | a.clone()                      | ā += ḡ (an output that is an input)                  |
+| `mul`      | a · b                          | ā += ḡ b,  b̄ += ḡ a                                 |
+| `div`      | a / b                          | ā += ḡ / b,  b̄ −= ḡ out / b                         |
+| `add/sub`  | a ± b                          | ā += ḡ,  b̄ ±= ḡ                                     |
+| `scale`    | c a  (`neg`: c = −1)         | ā += c ḡ                                             |
+| `addc`     | a + c                          | ā += ḡ                                               |
+| `rsubc`    | c − a                          | ā −= ḡ                                               |
+| `rdivc`    | c / a                          | ā −= ḡ out / a                                       |
+| `addcmul`  | s + c a b                      | s̄ += ḡ,  ā += c ḡ b,  b̄ += c ḡ a                   |
+| `addcdiv`  | s + c a / b                    | s̄ += ḡ,  ā += c ḡ / b,  b̄ −= c ḡ a / b²            |
+| `axpy`     | s + c a                        | s̄ += ḡ,  ā += c ḡ                                   |
+| `pow`      | a ** c                         | ā += c ḡ a^(c−1)                                     |
+| `powt`     | a ** b  (`rpowc`: c ** a)    | ā += ḡ b a^(b−1),  b̄ += ḡ out log a                 |
+| `atan2`    | atan2(a, b)                    | ā += ḡ b / (a² + b²),  b̄ −= ḡ a / (a² + b²)         |
+| `sqrt`, `rsqrt`, `exp`, `log`, `sin`, … | f(a) | ā += ḡ f′(a)                             |
+| `bcast`    | zeros_like(x_0) + a            | ā += ḡ (a constant or parameter-only output)         |
+| `clone`    | a.clone()                      | ā += ḡ (an output that is an input)                  |
 
-The *forward* function evaluates the program; :class:`Program` wraps it in a ``torch.autograd.Function``
+The *forward* function evaluates the program; `Program` wraps it in a `torch.autograd.Function`
 whose backward runs the generated *adjoint* (reverse-mode source transformation): plain tensor ops, no
 autograd graph to record or walk. Measured on the chain of integrators with r = 6 at batch 1024 (2,034 ops):
 forward+backward 17 ms, against 26 ms for autograd through the same forward code. When a caller asks for
-higher derivatives (``create_graph=True``) the backward instead re-runs the forward under autograd and
+higher derivatives (`create_graph=True`) the backward instead re-runs the forward under autograd and
 differentiates that, so every order of differentiation stays exact.
 """
 
@@ -64,7 +64,7 @@ _UNARY = {
 
 @dataclass(frozen=True)
 class Instr:
-    """``out = op(args; c)``: one torch op (module docstring); ``args`` are names or float literals."""
+    """`out = op(args; c)`: one torch op (module docstring); `args` are names or float literals."""
 
     out: str
     op: str
@@ -73,7 +73,7 @@ class Instr:
 
 
 def _is_literal(s: str) -> bool:
-    """A float literal such as ``0.5`` or ``(-2.0)``, as opposed to a value name (x_k, p_i, t_j, g_j)."""
+    """A float literal such as `0.5` or `(-2.0)`, as opposed to a value name (x_k, p_i, t_j, g_j)."""
     try:
         float(s.strip("()"))
     except ValueError:
@@ -134,7 +134,7 @@ def forward_text(ins: Instr) -> str:
 
 
 #: an adjoint value: (name of a tensor, scale); the adjoint is scale × tensor. Scales are carried along and
-#: folded into the fused ops that consume them (``value=``/``alpha=``), so a sign or a constant factor never
+#: folded into the fused ops that consume them (`value=`/`alpha=`), so a sign or a constant factor never
 #: costs an op of its own.
 _Adj = tuple[str, float]
 
@@ -180,7 +180,7 @@ class _Adjoint:
         return self.fresh(f"{g[0]} * {v}"), g[1]
 
     def acc(self, target: str, kind: str, u: _Adj, v: str | None = None, c: float = 1.0) -> None:
-        """target̄ += c·u (kind ``one``), c·u·v (``mul``) or c·u/v (``div``)."""
+        """target̄ += c·u (kind `one`), c·u·v (`mul`) or c·u/v (`div`)."""
         if not is_name(target):
             return
         if v is not None and _is_literal(v):  # a float literal factor (a constant): fold it into the scale
@@ -296,9 +296,9 @@ class _Adjoint:
 
 @dataclass
 class Program:
-    """A compiled program ``(x (B, n), p: sequence of 0-d tensors) -> K tensors (B,)``, differentiable.
+    """A compiled program `(x (B, n), p: sequence of 0-d tensors) -> K tensors (B,)`, differentiable.
 
-    Calling it runs the forward code; where autograd records, through :class:`_ProgramFunction`, whose
+    Calling it runs the forward code; where autograd records, through `_ProgramFunction`, whose
     backward is the generated adjoint.
     """
 
@@ -326,7 +326,7 @@ def functorch_active() -> bool:
 class _ProgramFunction(torch.autograd.Function):
     """Forward: the program's code without recording; backward: its generated adjoint.
 
-    Everything the adjoint reads is kept with ``save_for_backward`` (never as plain ``ctx`` attributes: an
+    Everything the adjoint reads is kept with `save_for_backward` (never as plain `ctx` attributes: an
     output kept that way would form a reference cycle and keep the whole graph alive until garbage
     collection).
     """
@@ -364,9 +364,9 @@ def compile_program(
     n_params: int,
     numbered: dict[tuple, str],
 ) -> Program:
-    """Print and compile the forward, forward-with-saving and adjoint functions of ``program``.
+    """Print and compile the forward, forward-with-saving and adjoint functions of `program`.
 
-    ``outputs`` must be distinct temporaries (the caller clones or broadcasts anything else); ``numbered``
+    `outputs` must be distinct temporaries (the caller clones or broadcasts anything else); `numbered`
     maps (op, args, c) to the temporary of the program that computes it.
     """
     head = [f"    {_targets('x', n)} = x.unbind(1)"]
@@ -408,7 +408,7 @@ def compile_program(
 
 
 def _targets(prefix: str, count: int) -> str:
-    """``x0, x1, x2`` (or ``x0,`` for one name): the left-hand side of an unpacking."""
+    """`x0, x1, x2` (or `x0,` for one name): the left-hand side of an unpacking."""
     names = ", ".join(f"{prefix}{i}" for i in range(count))
     return names + ("," if count == 1 else "")
 

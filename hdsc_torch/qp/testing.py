@@ -88,7 +88,7 @@ def _assemble(
 def infeasible_safety_qp(
     B: int, n_barrier: int, m: int = 2, seed: int = 0
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """Like :func:`safety_qp`, but the first barrier row cannot hold anywhere in the box:
+    """Like `safety_qp`, but the first barrier row cannot hold anywhere in the box:
     `a_0 = −max_{u ∈ box} b_0ᵀu − gap`, `gap > 0` of relative size `1e-4 … 1`."""
     Q, q, G, h = safety_qp(B, n_barrier, m, seed)
     g = torch.Generator().manual_seed(seed + 7919)

@@ -1,0 +1,126 @@
+"""A small grid sweep of config values, each point rolled out and measured like `train.py` does.
+
+    python scripts/sweep.py --config configs/car_single_obstacle.yaml --trajectories 200 \
+        --grid layer.lyapunov.decay=0,0.1,0.2 --grid "layer.barriers.*.gamma=[1,1],[10,10]"
+
+A `--grid KEY=V1,V2,…` names a config entry by its dotted path (`*` stands for every element of a list, e.g.
+every barrier tower) and its values (YAML, separated by commas outside brackets). Every combination is run
+with the config's seed and the given number of trajectories; the table (Markdown, on standard output) gives
+collisions and goal reached with 95 % Clopper–Pearson intervals, time to goal, final distance and the
+recovery, infeasible and off-Lyapunov-domain step rates, best first (no collision, then most goals reached).
+Combinations whose x0 lies outside a tower's domain are listed as inadmissible.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import itertools
+import re
+import sys
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # runs from a checkout without installing
+
+from hdsc_torch.experiment import Experiment, load_config
+
+
+def parse_grid(spec: str) -> tuple[str, list[Any]]:
+    key, _, values = spec.partition("=")
+    parts, depth, current = [], 0, ""
+    for ch in values:
+        depth += ch in "[{"
+        depth -= ch in "]}"
+        if ch == "," and depth == 0:
+            parts.append(current)
+            current = ""
+        else:
+            current += ch
+    parts.append(current)
+    return key.strip(), [yaml.safe_load(p) for p in parts]
+
+
+def assign(config: dict[str, Any], key: str, value: Any) -> None:
+    """Set the entry at the dotted path `key` (`*` = every list element)."""
+
+    def walk(node: Any, parts: list[str]) -> None:
+        head, rest = parts[0], parts[1:]
+        if head == "*":
+            for child in node:
+                walk(child, rest) if rest else None
+            if not rest:
+                raise ValueError(f"{key}: '*' cannot be the last part")
+            return
+        index: Any = int(head) if re.fullmatch(r"\d+", head) and isinstance(node, list) else head
+        if not rest:
+            node[index] = copy.deepcopy(value)
+            return
+        walk(node[index], rest)
+
+    walk(config, key.split("."))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--config", type=Path, required=True)
+    ap.add_argument("--trajectories", type=int, default=200)
+    ap.add_argument("--grid", action="append", default=[], help="KEY=V1,V2,… (repeatable)")
+    args = ap.parse_args()
+    base = load_config(args.config)
+    grids = [parse_grid(g) for g in args.grid]
+    keys = [k for k, _ in grids]
+    rows = []
+    for values in itertools.product(*(v for _, v in grids)):
+        config = copy.deepcopy(base)
+        config["simulation"]["trajectories"] = args.trajectories
+        for k, v in zip(keys, values, strict=True):
+            assign(config, k, v)
+        label = ", ".join(f"{k.split('.')[-1]}={v}" for k, v in zip(keys, values, strict=True))
+        try:
+            experiment = Experiment.from_config(config)
+        except ValueError as err:
+            rows.append((label, None, str(err).split(": ", 1)[-1][:80]))
+            print(f"{label}: inadmissible", file=sys.stderr)
+            continue
+        _, m = experiment.run(progress=False)
+        rows.append((label, m, ""))
+        print(
+            f"{label}: {m['violations']['count']} collisions, {m['goal_reached']['count']} reached",
+            file=sys.stderr,
+        )
+
+    def order(row):
+        m = row[1]
+        if m is None:
+            return (2, 0.0)
+        return (0 if m["violations"]["count"] == 0 else 1, -m["goal_reached"]["rate"])
+
+    rows.sort(key=order)
+    n = args.trajectories
+    print(f"{args.config} · {n} trajectories per point · seed {base['simulation'].get('seed', 0)}\n")
+    print(
+        "| values | collisions (95 % CI) | goal reached (95 % CI) | time to goal | final distance | recovery "
+        "| infeasible | off-Lyapunov |"
+    )
+    print("|---|---|---|---|---|---|---|---|")
+    for label, m, note in rows:
+        if m is None:
+            print(f"| {label} | inadmissible: {note} | | | | | | |")
+            continue
+        v, g = m["violations"], m["goal_reached"]
+        t = m["time_to_goal"]["mean"]
+        r = m.get("step_rates", {})
+        print(
+            f"| {label} | {v['count']}/{n} ({100 * v['ci95'][1]:.1f} %) | {g['count']}/{n} "
+            f"({100 * g['ci95'][0]:.1f}–{100 * g['ci95'][1]:.1f} %) | {'—' if t is None else f'{t:.2f} s'} | "
+            f"{m['final_distance']['mean']:.2f} ± {m['final_distance']['std']:.2f} | "
+            f"{100 * r.get('recovery', 0):.2f} % | {100 * r.get('infeasible', 0):.2f} % | "
+            f"{100 * r.get('off_lyapunov_domain', 0):.2f} % |"
+        )
+
+
+if __name__ == "__main__":
+    main()
