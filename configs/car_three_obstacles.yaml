@@ -1,41 +1,57 @@
-# The paper's 2-D car with three obstacles (paper §VI): one barrier tower and one hard QP row per
-# obstacle; the safe set is the intersection (docs/theory.md §9.2). r_b = r_l = 2. Start v0 = 1.0 m/s.
-layer:
-  system:
-    class: Unicycle
-    kwargs: {sigma: 0.1}
-  barriers:
-    - function: {class: Ball, kwargs: {center: [1.0, 1.0], radius: 0.4, dims: [0, 1], safe: outside}}
+# The paper's 2-D car with three obstacles (paper §VI), learned: `python train.py fit` (the default).
+# One barrier tower and one hard QP row per obstacle; the safe set is their intersection (docs/theory.md
+# §9.2); r_b = r_l = 2; u_ref = 0 (the paper's problem, mode a). Start (0, 0) heading 0 (+y) at v0 = 1 m/s.
+# Q: the paper's diagonal [1000, 10], read as (u_v, u_θ) — docs/closed_loop.md §2.
+# The Lyapunov margin starts at the deliberately poor d = 0: with it no car reaches the goal (0/100 in the
+# sweep of docs/closed_loop.md §3; the before/after table printed at the end of fit measures it on 1,000
+# held-out episodes). Training learns every gain and d.
+seed_everything: 0
+trainer:
+  max_steps: 30
+  val_check_interval: 10
+  check_val_every_n_epoch: null
+  num_sanity_val_steps: 0
+  log_every_n_steps: 1
+  enable_model_summary: false
+  default_root_dir: runs/car_three_obstacles
+model:
+  layer:
+    system:
+      class: Unicycle
+      kwargs: {sigma: 0.1}
+    barriers:
+      - function: {class: Ball, kwargs: {center: [1.0, 1.0], radius: 0.4, dims: [0, 1], safe: outside}}
+        relative_degree: 2
+        gamma: [10.0, 10.0]
+        alpha: [4.0, 4.0]
+      - function: {class: Ball, kwargs: {center: [1.0, 4.0], radius: 0.4, dims: [0, 1], safe: outside}}
+        relative_degree: 2
+        gamma: [10.0, 10.0]
+        alpha: [4.0, 4.0]
+      - function: {class: Ball, kwargs: {center: [3.0, 2.5], radius: 0.6, dims: [0, 1], safe: outside}}
+        relative_degree: 2
+        gamma: [10.0, 10.0]
+        alpha: [4.0, 4.0]
+    lyapunov:
+      function: {class: QuadraticLyapunov, kwargs: {goal: [4.0, 4.0], dims: [0, 1], weight: 0.5}}
       relative_degree: 2
-      gamma: [10.0, 10.0]
-      alpha: [4.0, 4.0]
-    - function: {class: Ball, kwargs: {center: [1.0, 4.0], radius: 0.4, dims: [0, 1], safe: outside}}
-      relative_degree: 2
-      gamma: [10.0, 10.0]
-      alpha: [4.0, 4.0]
-    - function: {class: Ball, kwargs: {center: [3.0, 2.5], radius: 0.6, dims: [0, 1], safe: outside}}
-      relative_degree: 2
-      gamma: [10.0, 10.0]
-      alpha: [4.0, 4.0]
-  lyapunov:
-    function: {class: QuadraticLyapunov, kwargs: {goal: [4.0, 4.0], dims: [0, 1], weight: 0.5}}
-    relative_degree: 2
-    upsilon: [1.0]
-    beta: [1.0]
-    d: -2.0  # asks V̇_0 ≤ −2 (docs/closed_loop.md: with d ≥ 0 no tried gains reach the goal)
-  Q: [10.0, 1000.0]  # the paper's diagonal [1000, 10], read as (u_v, u_θ): docs/closed_loop.md
-  p: 1000.0
-  u_lo: [-10.0, -3.0]
-  u_hi: [10.0, 3.0]
-  backend: exact
-  mode: elastic
-task:
-  target: [4.0, 4.0]
-  dims: [0, 1]
-  tolerance: 0.3
-simulation:
+      upsilon: [1.0]
+      beta: [1.0]
+      d: 0.0
+    Q: [10.0, 1000.0]
+    p: 1000.0
+    u_lo: [-10.0, -3.0]
+    u_hi: [10.0, 3.0]
+  task: {target: [4.0, 4.0], dims: [0, 1], tolerance: 0.3}
   x0: [0.0, 0.0, 0.0, 1.0]
+  x0_spread: [0.05, 0.05, 0.05, 0.05]
   T: 8.0
   dt: 0.01
-  trajectories: 1000
-  seed: 0
+  lr: 0.1
+  state_grad_clip: 0.1  # per-trajectory clip of the gradient into each state (hdsc_torch.sim.rollout)
+  checkpoint_every: null  # the whole 8 s graph: about 1 GB at batch 32, and 3× faster than checkpointing
+data:
+  batch_size: 32
+  train_episodes: 960
+  val_episodes: 64
+  test_episodes: 1000

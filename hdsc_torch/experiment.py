@@ -1,161 +1,312 @@
-"""A configured closed-loop experiment: build it from YAML, roll it out, report safety and task together.
+"""A closed-loop experiment: the controller, the task, the episodes, and their measurement.
 
-A config file has these sections (see `configs/`); an unknown or misspelt key is an error naming it:
+An `Experiment` is built from the `model:` section of a config (the same arguments as
+`hdsc_torch.training.SafetyLearner`): the safety layer, where u_ref comes from (nothing, a fixed nominal
+controller, or a policy network), the goal, the initial state, the horizon and the integrator.
 
-```yaml
-name: car_three_obstacles          # default: the file's stem
-layer:        # SafetyLayer.from_config: system, barriers, lyapunov, Q, p, u_lo, u_hi, backend, mode, …
-controller:   # optional: nominal: {class: GoToGoal, kwargs: {...}} gives u_ref (a safety filter); else 0
-task:         # Goal: target, dims, tolerance, [rate_dims, rate_tolerance]
-simulation:   # x0 (n floats), T, dt, trajectories, seed, device, [integrator: {method, substeps}]
-output:       # optional: dir (default runs/<name>)
-```
+**Episodes.** An episode id fixes, through a generator seeded by (seed, id), an initial state (x0 plus a
+uniform perturbation of half-width `x0_spread`, used in training only) and the whole Brownian path of the
+rollout. The same id gives the same episode on any rank and in any process; evaluation uses held-out ids
+(`TEST_EPISODES` + i) from x0 exactly.
 
-`run` returns the rollout and its metrics (`hdsc_torch.evaluation.closed_loop_metrics`); `write_outputs`
-writes them: `metrics.json` and the layer file `safety_layer.pt` (both atomically) and TensorBoard events.
+`Experiment.evaluate` rolls held-out episodes out (`hdsc_torch.sim.simulate`: no gradients, per-step flags,
+the Brownian-bridge estimate) and `closed_loop_metrics` measures safety and task together; `summary` prints
+them, `write_outputs` writes metrics.json (atomically), the layer file, figures and TensorBoard events.
 """
 
 from __future__ import annotations
 
+import copy
+import inspect
 import json
 import math
 import os
+import re
 import time
-from dataclasses import dataclass
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import torch
 import yaml
+from torch import nn
 
 from hdsc_torch._config import check_keys
-from hdsc_torch._io import write_text_atomic
-from hdsc_torch.controllers import SafetyFilter, build_controller
+from hdsc_torch._io import write_atomic, write_text_atomic
+from hdsc_torch.controllers import build_controller
 from hdsc_torch.evaluation import closed_loop_metrics
 from hdsc_torch.integrators import Integrator
-from hdsc_torch.layer import SafetyLayer
-from hdsc_torch.sim import Rollout, simulate
+from hdsc_torch.layer import SafetyLayer, SafetyResult
+from hdsc_torch.sim import Rollout, Trajectory, rollout, simulate
 from hdsc_torch.task import Goal
 
-_SECTIONS = {"name", "layer", "controller", "task", "simulation", "output"}
-_SIMULATION = {"x0", "T", "dt", "trajectories", "seed", "device", "integrator"}
+#: the `model:` arguments of `hdsc_torch.training.SafetyLearner` that only training uses
+TRAINING_KEYS = frozenset(
+    {
+        "train_layer",
+        "loss",
+        "barrier_margin",
+        "lr",
+        "policy_lr",
+        "grad_clip",
+        "checkpoint_every",
+        "truncate_every",
+        "state_grad_clip",
+        "figure_trajectories",
+    }
+)
+#: held-out episode ids start here (validation) and at twice this (test)
+VAL_EPISODES = 1 << 40
+TEST_EPISODES = 2 << 40
+_SECTIONS = {"seed_everything", "trainer", "model", "data", "optimizer", "lr_scheduler", "ckpt_path"}
 
 
 def load_config(path: str | os.PathLike) -> dict[str, Any]:
-    """Read a YAML experiment config; its `name` defaults to the file's stem."""
+    """Read a YAML config (the LightningCLI sections `seed_everything`, `trainer`, `model`, `data`)."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"config file not found: {path}")
     with path.open() as fh:
         config = yaml.safe_load(fh)
-    check_keys(f"{path}", config, _SECTIONS, required=("layer", "simulation"))
-    config.setdefault("name", path.stem)
+    check_keys(f"{path}", config, _SECTIONS, required=("model",))
     return config
 
 
-@dataclass
-class Experiment:
-    """Everything a closed-loop run needs, built and checked from a config (`Experiment.from_config`)."""
+def set_dotted(config: dict[str, Any], key: str, value: Any) -> None:
+    """Set the entry at the dotted path `key` of a nested config (`*` = every element of a list)."""
 
-    name: str
-    controller: SafetyFilter
-    goal: Goal | None
-    x0: torch.Tensor  # (n,)
-    T: float
-    dt: float
-    trajectories: int
-    seed: int
-    device: torch.device
-    integrator: Integrator
+    def walk(node: Any, parts: list[str]) -> None:
+        head, rest = parts[0], parts[1:]
+        if head == "*":
+            if not rest:
+                raise ValueError(f"{key}: '*' must not be the last part")
+            for child in node:
+                walk(child, rest)
+            return
+        index: Any = int(head) if isinstance(node, list) and re.fullmatch(r"\d+", head) else head
+        if not rest:
+            node[index] = copy.deepcopy(value)
+            return
+        if isinstance(node, dict) and index not in node:
+            raise ValueError(f"{key}: no entry {head!r} in the config")
+        walk(node[index], rest)
 
-    @property
-    def layer(self) -> SafetyLayer:
-        return self.controller.layer
+    walk(config, key.split("."))
 
-    @classmethod
-    def from_config(cls, config: dict[str, Any]) -> Experiment:
-        """Build and check the experiment; every error names the config key at fault."""
-        check_keys("config", config, _SECTIONS, required=("layer", "simulation"))
-        sim = config["simulation"]
-        check_keys("simulation", sim, _SIMULATION, required=("x0",))
-        device = torch.device(sim.get("device", "cpu"))
-        layer = SafetyLayer.from_config(config["layer"]).to(device)
-        system = layer.system
-        controller = config.get("controller") or {}
-        check_keys("controller", controller, {"nominal"})
-        nominal = None if controller.get("nominal") is None else build_controller(controller["nominal"])
-        goal = None
-        if config.get("task") is not None:
-            goal = Goal.from_config(config["task"])
-            goal.check(system.state_dim)
-        x0 = _floats("simulation.x0", sim["x0"], system.state_dim)
-        T = _positive("simulation.T", sim.get("T", 8.0))
-        dt = _positive("simulation.dt", sim.get("dt", 0.01))
-        trajectories = _count("simulation.trajectories", sim.get("trajectories", 1000))
-        seed = _count("simulation.seed", sim.get("seed", 0), minimum=0)
-        spec = sim.get("integrator") or {}
-        check_keys("simulation.integrator", spec, {"method", "substeps"})
-        integrator = Integrator.for_system(system, dt, spec.get("method"), spec.get("substeps"))
-        x0_t = torch.tensor(x0, dtype=torch.float64, device=device)
+
+class Policy(nn.Module):
+    """π_θ(x) = c + r ⊙ tanh(MLP(x)), with c, r the centre and half-width of the control box (an unbounded
+    component gets c = 0, r = 1): a reference control that always lies in the box."""
+
+    def __init__(
+        self, state_dim: int, u_lo: torch.Tensor, u_hi: torch.Tensor, hidden: Sequence[int] = (64, 64)
+    ):
+        super().__init__()
+        sizes = [state_dim, *[int(h) for h in hidden], u_lo.shape[0]]
+        layers: list[nn.Module] = []
+        for i in range(len(sizes) - 1):
+            layers.append(nn.Linear(sizes[i], sizes[i + 1], dtype=torch.float64))
+            if i < len(sizes) - 2:
+                layers.append(nn.Tanh())
+        self.net = nn.Sequential(*layers)
+        finite = torch.isfinite(u_lo) & torch.isfinite(u_hi)
+        self.register_buffer("centre", torch.where(finite, (u_lo + u_hi) / 2, 0.0))
+        self.register_buffer("radius", torch.where(finite, (u_hi - u_lo) / 2, 1.0))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.centre + self.radius * torch.tanh(self.net(x.to(torch.float64)))
+
+
+class Experiment(nn.Module):
+    """The controller (layer + u_ref source), the task and the episodes of a configured closed loop.
+
+    Args:
+        layer: the `SafetyLayer` configuration (`SafetyLayer.from_config`), or a layer.
+        task: the goal region (`Goal.from_config`).
+        x0: the nominal initial state (n floats); it must lie in every tower's domain.
+        x0_spread: half-widths (n floats) of the uniform perturbation of x0 in training episodes.
+        T, dt: horizon and control period (s).
+        integrator: `{method, substeps}` (default `Integrator.for_system`).
+        nominal: a fixed nominal controller giving u_ref (`{class, kwargs}`, `hdsc_torch.controllers`).
+        policy: `{hidden: [sizes]}`: a policy network giving u_ref, or None.
+        seed: the seed of the episodes.
+    """
+
+    def __init__(
+        self,
+        layer: dict[str, Any] | SafetyLayer,
+        task: dict[str, Any],
+        x0: list[float],
+        x0_spread: list[float] | None = None,
+        T: float = 8.0,
+        dt: float = 0.01,
+        integrator: dict[str, Any] | None = None,
+        nominal: dict[str, Any] | None = None,
+        policy: dict[str, Any] | None = None,
+        seed: int = 0,
+    ):
+        super().__init__()
+        self.layer = layer if isinstance(layer, SafetyLayer) else SafetyLayer.from_config(layer)
+        system = self.layer.system
+        self.goal = Goal.from_config(task)
+        self.goal.check(system.state_dim)
+        self.register_buffer(
+            "x0", torch.tensor(check_floats("model.x0", x0, system.state_dim), dtype=torch.float64)
+        )
+        spread = [0.0] * system.state_dim if x0_spread is None else x0_spread
+        spread_t = torch.tensor(
+            check_floats("model.x0_spread", spread, system.state_dim), dtype=torch.float64
+        )
+        self.register_buffer("x0_spread", spread_t)
+        self.T, self.dt = check_positive("model.T", T), check_positive("model.dt", dt)
+        self.periods = round(self.T / self.dt)
+        spec = integrator or {}
+        check_keys("model.integrator", spec, {"method", "substeps"})
+        self.integrator = Integrator.for_system(system, self.dt, spec.get("method"), spec.get("substeps"))
+        if nominal is not None and policy is not None:
+            raise ValueError("model.nominal and model.policy must not both be given: u_ref comes from one")
+        self.nominal = None if nominal is None else build_controller(nominal)
+        self.policy = None
+        if policy is not None:
+            check_keys("model.policy", policy, {"hidden"})
+            self.policy = Policy(
+                system.state_dim, self.layer.u_lo, self.layer.u_hi, policy.get("hidden", (64, 64))
+            )
+        self.seed = check_count("seed", seed, minimum=0)
         try:
-            layer.check_domain(x0_t[None])
+            self.layer.check_domain(self.x0[None])
         except ValueError as err:
             raise ValueError(
-                f"simulation.x0 must lie in every tower's domain for the configured gains, got {err}"
+                f"model.x0 must lie in every tower's domain for the configured gains, got {err}"
             ) from None
-        return cls(
-            name=str(config.get("name", "experiment")),
-            controller=SafetyFilter(layer, nominal).to(device),
-            goal=goal,
-            x0=x0_t,
-            T=T,
-            dt=dt,
-            trajectories=trajectories,
-            seed=seed,
-            device=device,
-            integrator=integrator,
+        with (
+            torch.no_grad()
+        ):  # the towers' first call checks the relative degree (not in a checkpointed rollout)
+            self.solve(self.x0[None])
+
+    @classmethod
+    def from_config(cls, config: dict[str, Any], layer: SafetyLayer | None = None) -> Experiment:
+        """From a whole config (its `model` section and `seed_everything`), optionally with another layer."""
+        model = {k: v for k, v in config["model"].items() if k not in TRAINING_KEYS}
+        known = set(inspect.signature(cls.__init__).parameters) - {"self"}
+        check_keys("model", model, known, required=("layer", "task", "x0"))
+        model.setdefault("seed", config.get("seed_everything", 0) or 0)
+        if layer is not None:
+            model["layer"] = layer
+        return cls(**model)
+
+    # -- the closed loop ------------------------------------------------------------------------------
+    def reference(self, x: torch.Tensor) -> torch.Tensor | None:
+        """u_ref at states x: from the policy, or the nominal controller, or None (u_ref = 0)."""
+        if self.policy is not None:
+            return self.policy(x)
+        if self.nominal is not None:
+            return self.nominal(x)
+        return None
+
+    def solve(self, x: torch.Tensor) -> SafetyResult:
+        """The layer's answer at states x with this experiment's u_ref."""
+        return self.layer.solve(x, self.reference(x))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.solve(x).u
+
+    def episodes(self, ids: torch.Tensor, spread: bool) -> tuple[torch.Tensor, torch.Tensor]:
+        """Initial states (B, n) and Brownian increments (S, B, substeps, w) of the episodes `ids`.
+
+        With `spread`, x0 is perturbed uniformly by ±`x0_spread`; a perturbed state outside a tower's domain
+        is replaced by x0.
+        """
+        system, device = self.layer.system, self.x0.device
+        x0, spread_t = self.x0.cpu(), self.x0_spread.cpu()
+        starts, noises = [], []
+        for episode in ids.tolist():
+            g = torch.Generator().manual_seed((self.seed * 0x9E3779B97F4A7C15 + int(episode)) % (1 << 63))
+            offset = (2 * torch.rand(system.state_dim, generator=g, dtype=torch.float64) - 1) * spread_t
+            starts.append(x0 + offset if spread else x0)
+            noises.append(self.integrator.noise(1, system, self.dt, g, periods=self.periods)[:, 0])
+        starts_t = torch.stack(starts).to(device)
+        if spread and bool(spread_t.any()):
+            with torch.no_grad():
+                inside = self.layer.solve(starts_t).in_domain
+            starts_t = torch.where(inside[:, None], starts_t, self.x0)
+        return starts_t, torch.stack(noises, dim=1).to(device)
+
+    def rollout(self, x0: torch.Tensor, noise: torch.Tensor, **options: Any) -> Trajectory:
+        """The differentiable closed-loop rollout from `x0` driven by `noise` (`hdsc_torch.sim.rollout`;
+        `options`: checkpoint_every, truncate_every, state_grad_clip)."""
+        barriers = [t.function for t in self.layer.barriers]
+        return rollout(
+            self.layer.system, self.solve, x0, self.dt, noise, barriers, integrator=self.integrator, **options
         )
 
-    def run(self, *, progress: bool | None = None) -> tuple[Rollout, dict[str, Any]]:
-        """Roll out `trajectories` paths from x0 (one generator seeded with `seed`) and measure them."""
-        gen = torch.Generator(device=self.device).manual_seed(self.seed)
-        x0 = self.x0.expand(self.trajectories, -1).clone()
-        barriers = [tower.function for tower in self.layer.barriers]
-        start = time.perf_counter()
-        roll = simulate(
+    def evaluate(self, ids: torch.Tensor, *, progress: bool | None = False) -> Rollout:
+        """The evaluation rollout of the episodes `ids` from x0 (no gradients, flags, bridge estimate)."""
+        x0, noise = self.episodes(ids, spread=False)
+        barriers = [t.function for t in self.layer.barriers]
+        return simulate(
             self.layer.system,
-            self.controller.solve,
+            self.solve,
             x0,
             self.T,
             self.dt,
             barriers,
-            gen,
             integrator=self.integrator,
+            noise=noise,
             progress=progress,
         )
-        seconds = time.perf_counter() - start
-        metrics = {"name": self.name, **closed_loop_metrics(roll, self.goal), "wall_seconds": seconds}
-        metrics["seed"] = self.seed
+
+    def held_out(
+        self, n: int, batch: int = 250, *, progress: bool | None = False
+    ) -> tuple[Rollout, dict[str, Any]]:
+        """Roll out the first `n` held-out test episodes in batches and measure them together."""
+        start = time.perf_counter()
+        ids = torch.arange(TEST_EPISODES, TEST_EPISODES + check_count("trajectories", n), dtype=torch.int64)
+        rollouts = [self.evaluate(chunk, progress=progress) for chunk in ids.split(batch)]
+        roll = merge_rollouts(rollouts)
+        metrics = closed_loop_metrics(roll, self.goal)
+        metrics["wall_seconds"] = time.perf_counter() - start
+        metrics["episodes"] = f"held-out test ids {TEST_EPISODES} … {TEST_EPISODES + n - 1}, seed {self.seed}"
         return roll, metrics
+
+
+def merge_rollouts(rollouts: list[Rollout]) -> Rollout:
+    """Concatenate rollouts of the same horizon along the batch."""
+    r0 = rollouts[0]
+    return Rollout(
+        t=r0.t,
+        x=torch.cat([r.x for r in rollouts], 1),
+        u=torch.cat([r.u for r in rollouts], 1),
+        h=torch.cat([r.h for r in rollouts], 1),
+        alive=torch.cat([r.alive for r in rollouts], 1),
+        violated=torch.cat([r.violated for r in rollouts]),
+        diverged=torch.cat([r.diverged for r in rollouts]),
+        bridge_probability=torch.cat([r.bridge_probability for r in rollouts]),
+        dt=r0.dt,
+        integrator=r0.integrator,
+        flags={k: torch.cat([r.flags[k] for r in rollouts], 1) for k in r0.flags},
+        delta=torch.cat([r.delta for r in rollouts], 1) if r0.delta is not None else None,
+    )
 
 
 def write_outputs(
     output_dir: str | os.PathLike, experiment: Experiment, roll: Rollout, metrics: dict[str, Any]
 ) -> None:
-    """Write `metrics.json` and `safety_layer.pt` atomically and the TensorBoard events of a run."""
+    """Write `metrics.json` and `safety_layer.pt` atomically, `trajectories.png`, and TensorBoard events."""
     from torch.utils.tensorboard import SummaryWriter
+
+    from hdsc_torch.figures import trajectory_figure
 
     out = Path(output_dir)
     out.mkdir(parents=True, exist_ok=True)
     experiment.layer.save(out / "safety_layer.pt")
     write_text_atomic(out / "metrics.json", json.dumps(metrics, indent=2) + "\n")
+    fig = trajectory_figure(roll.x, roll.dt, experiment.goal, experiment.layer)
+    write_atomic(out / "trajectories.png", lambda fh: fig.savefig(fh, format="png", dpi=100))
     with SummaryWriter(log_dir=str(out / "tensorboard")) as writer:
         for key, value in _scalars(metrics):
             writer.add_scalar(f"eval/{key}", value, 0)
-        for j in range(roll.h.shape[2]):
-            min_h = roll.h[:, :, j].min(dim=1).values
-            for s in range(0, roll.h.shape[0], max(1, roll.h.shape[0] // 200)):
-                writer.add_scalar(f"rollout/min_h{j}", float(min_h[s]), s)
+        writer.add_figure("eval/trajectories", fig, 0)
 
 
 def summary(metrics: dict[str, Any]) -> str:
@@ -168,8 +319,9 @@ def summary(metrics: dict[str, Any]) -> str:
 
     integ = metrics["integrator"]
     lines = [
-        f"{metrics['name']}: {n} trajectories × {metrics['periods']} periods of {metrics['dt']} s "
-        f"({integ['method']}, {integ['substeps']} sub-steps), {metrics['wall_seconds']:.1f} s",
+        f"{metrics.get('name', 'experiment')}: {n} trajectories × {metrics['periods']} periods of "
+        f"{metrics['dt']} s "
+        f"({integ['method']}, {integ['substeps']} sub-steps), {metrics.get('wall_seconds', 0.0):.1f} s",
         f"  violations     {pct(metrics['violations'])}; bridge-corrected rate "
         f"{metrics['bridge_corrected_violation_rate']:.2e}; diverged {metrics['diverged']}",
     ]
@@ -202,7 +354,8 @@ def _scalars(metrics: dict[str, Any], prefix: str = ""):
             yield f"{prefix}{key}", value
 
 
-def _floats(key: str, value: Any, size: int) -> list[float]:
+def check_floats(key: str, value: Any, size: int) -> list[float]:
+    """`value` as a list of `size` finite floats, or a ValueError naming `key`."""
     if not isinstance(value, list | tuple) or len(value) != size:
         raise ValueError(f"{key} must be a list of {size} floats (the state dimension), got {value!r}")
     out = []
@@ -213,7 +366,8 @@ def _floats(key: str, value: Any, size: int) -> list[float]:
     return out
 
 
-def _positive(key: str, value: Any) -> float:
+def check_positive(key: str, value: Any) -> float:
+    """`value` as a finite float > 0, or a ValueError naming `key`."""
     if (
         isinstance(value, bool)
         or not isinstance(value, int | float)
@@ -223,7 +377,8 @@ def _positive(key: str, value: Any) -> float:
     return float(value)
 
 
-def _count(key: str, value: Any, minimum: int = 1) -> int:
+def check_count(key: str, value: Any, minimum: int = 1) -> int:
+    """`value` as an int ≥ `minimum`, or a ValueError naming `key`."""
     if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
         raise ValueError(f"{key} must be an int >= {minimum}, got {value!r}")
     return value

@@ -110,6 +110,8 @@ class SafetyResult:
         barrier_in_domain: (B, K) bool, tower k's levels ψ_0 … ψ_{r_b−1} are all > 0 (and finite).
         lyapunov_in_domain: (B,) bool, the Lyapunov levels χ_1 … χ_{r_l−1} are all > 0 (True without one).
         barrier_violation: (B, K) max(0, −(a_k + b_kᵀu)) where tower k is in its domain, else 0.
+        barrier_margin: (B, K) min_i ψ_i of tower k (ψ_0 = h included): > 0 exactly in its domain;
+            differentiable, for losses on the levels rather than on γ/ψ.
         a: (B, K), b: (B, K, m) the barrier rows; c: (B,), e: (B, m) the Lyapunov row (None without one).
             As evaluated: meaningful only where the tower is in its domain.
     """
@@ -122,6 +124,7 @@ class SafetyResult:
     barrier_in_domain: torch.Tensor
     lyapunov_in_domain: torch.Tensor
     barrier_violation: torch.Tensor
+    barrier_margin: torch.Tensor
     a: torch.Tensor
     b: torch.Tensor
     c: torch.Tensor | None
@@ -140,6 +143,7 @@ class _Rows:
     a: torch.Tensor  # (B, K)
     b: torch.Tensor  # (B, K, m)
     in_domain: torch.Tensor  # (B, K)
+    margin: torch.Tensor  # (B, K) min over each tower's levels
     c: torch.Tensor | None  # (B,)
     e: torch.Tensor | None  # (B, m)
     lyapunov_in_domain: torch.Tensor  # (B,)
@@ -263,6 +267,7 @@ class SafetyLayer(nn.Module):
             barrier_in_domain=rows.in_domain,
             lyapunov_in_domain=rows.lyapunov_in_domain,
             barrier_violation=violation,
+            barrier_margin=rows.margin,
             a=rows.a,
             b=rows.b,
             c=rows.c,
@@ -309,11 +314,12 @@ class SafetyLayer(nn.Module):
     def _rows(self, x: torch.Tensor) -> _Rows:
         """Every tower's top row at the checked states `x`, and where each tower is in its domain."""
         B, m, f64 = x.shape[0], self.system.control_dim, torch.float64
-        a_rows, b_rows, masks = [], [], []
+        a_rows, b_rows, masks, margins = [], [], [], []
         for tower in self.barriers:
             ev = tower.evaluate_checked(x)
             a, b = ev.a.to(f64), ev.b.to(f64)
             masks.append(_in_domain(ev.levels, a, b))
+            margins.append(ev.levels.min(dim=1).values.to(f64))
             a_rows.append(a)
             b_rows.append(b)
         c = e = None
@@ -324,11 +330,16 @@ class SafetyLayer(nn.Module):
             lyapunov_in_domain = _in_domain(ev.levels, c, e)
         if not a_rows:
             empty = torch.zeros(B, 0, dtype=torch.bool, device=x.device)
-            return _Rows(
-                x.new_zeros(B, 0, dtype=f64), x.new_zeros(B, 0, m, dtype=f64), empty, c, e, lyapunov_in_domain
-            )
+            none = x.new_zeros(B, 0, dtype=f64)
+            return _Rows(none, x.new_zeros(B, 0, m, dtype=f64), empty, none, c, e, lyapunov_in_domain)
         return _Rows(
-            torch.stack(a_rows, 1), torch.stack(b_rows, 1), torch.stack(masks, 1), c, e, lyapunov_in_domain
+            torch.stack(a_rows, 1),
+            torch.stack(b_rows, 1),
+            torch.stack(masks, 1),
+            torch.stack(margins, 1),
+            c,
+            e,
+            lyapunov_in_domain,
         )
 
     def _target(self, rows: _Rows, recovery: torch.Tensor, u_ref: torch.Tensor) -> torch.Tensor:
@@ -413,15 +424,15 @@ class SafetyLayer(nn.Module):
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Rows −b_kᵀu (− s_k) ≤ a_k, each scaled to unit norm (B, K, n), (B, K).
 
-        Scaling a row does not change the solution, only the conditioning (|b| ≈ 1e−7 next to |a| ≈ 10 on
-        the pendulum); the scale is detached, which is exact for the same reason. The elastic slack s_k is
-        in units of the normalised row.
+        Scaling a hard row does not change the solution, only the conditioning (|b| ≈ 1e−7 next to |a| ≈ 10
+        on the pendulum), so for hard rows the scale is detached, which is exact. The elastic slack s_k is in
+        units of the normalised row: there the scale shapes the solution and keeps its gradient.
         """
         B, K, _ = b.shape
         G = torch.cat([-b, b.new_zeros(B, K, n_delta)], dim=2)
-        norm = (
-            torch.linalg.vector_norm(torch.cat([G, a[..., None]], dim=-1), dim=-1).detach().clamp_min(1e-300)
-        )
+        norm = torch.linalg.vector_norm(torch.cat([G, a[..., None]], dim=-1), dim=-1).clamp_min(1e-300)
+        if not n_slack:
+            norm = norm.detach()
         G, h = G / norm[..., None], a / norm
         if n_slack:
             G = torch.cat([G, -torch.eye(K, dtype=b.dtype, device=b.device).expand(B, K, K)], dim=2)
@@ -555,6 +566,7 @@ def _take(rows: _Rows, idx: torch.Tensor) -> _Rows:
         rows.a[idx],
         rows.b[idx],
         rows.in_domain[idx],
+        rows.margin[idx],
         pick(rows.c),
         pick(rows.e),
         rows.lyapunov_in_domain[idx],

@@ -1,11 +1,12 @@
 """A small grid sweep of config values, each point rolled out and measured like `train.py` does.
 
     python scripts/sweep.py --config configs/car_single_obstacle.yaml --trajectories 200 \
-        --grid layer.lyapunov.decay=0,0.1,0.2 --grid "layer.barriers.*.gamma=[1,1],[10,10]"
+        --grid model.layer.lyapunov.decay=0,0.1,0.2 --grid "model.layer.barriers.*.gamma=[1,1],[10,10]"
 
 A `--grid KEY=V1,V2,…` names a config entry by its dotted path (`*` stands for every element of a list, e.g.
 every barrier tower) and its values (YAML, separated by commas outside brackets). Every combination is run
-with the config's seed and the given number of trajectories; the table (Markdown, on standard output) gives
+on the same held-out episodes (`Experiment.held_out`: the config's seed, each episode its own Brownian
+path) with the given number of trajectories; the table (Markdown, on standard output) gives
 collisions and goal reached with 95 % Clopper–Pearson intervals, time to goal, final distance and the
 recovery, infeasible and off-Lyapunov-domain step rates, best first (no collision, then most goals reached).
 Combinations whose x0 lies outside a tower's domain are listed as inadmissible.
@@ -16,7 +17,6 @@ from __future__ import annotations
 import argparse
 import copy
 import itertools
-import re
 import sys
 from pathlib import Path
 from typing import Any
@@ -25,7 +25,7 @@ import yaml
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # runs from a checkout without installing
 
-from hdsc_torch.experiment import Experiment, load_config
+from hdsc_torch.experiment import Experiment, load_config, set_dotted
 
 
 def parse_grid(spec: str) -> tuple[str, list[Any]]:
@@ -43,26 +43,6 @@ def parse_grid(spec: str) -> tuple[str, list[Any]]:
     return key.strip(), [yaml.safe_load(p) for p in parts]
 
 
-def assign(config: dict[str, Any], key: str, value: Any) -> None:
-    """Set the entry at the dotted path `key` (`*` = every list element)."""
-
-    def walk(node: Any, parts: list[str]) -> None:
-        head, rest = parts[0], parts[1:]
-        if head == "*":
-            for child in node:
-                walk(child, rest) if rest else None
-            if not rest:
-                raise ValueError(f"{key}: '*' cannot be the last part")
-            return
-        index: Any = int(head) if re.fullmatch(r"\d+", head) and isinstance(node, list) else head
-        if not rest:
-            node[index] = copy.deepcopy(value)
-            return
-        walk(node[index], rest)
-
-    walk(config, key.split("."))
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--config", type=Path, required=True)
@@ -75,9 +55,8 @@ def main() -> None:
     rows = []
     for values in itertools.product(*(v for _, v in grids)):
         config = copy.deepcopy(base)
-        config["simulation"]["trajectories"] = args.trajectories
         for k, v in zip(keys, values, strict=True):
-            assign(config, k, v)
+            set_dotted(config, k, v)
         label = ", ".join(f"{k.split('.')[-1]}={v}" for k, v in zip(keys, values, strict=True))
         try:
             experiment = Experiment.from_config(config)
@@ -85,7 +64,7 @@ def main() -> None:
             rows.append((label, None, str(err).split(": ", 1)[-1][:80]))
             print(f"{label}: inadmissible", file=sys.stderr)
             continue
-        _, m = experiment.run(progress=False)
+        _, m = experiment.held_out(args.trajectories)
         rows.append((label, m, ""))
         print(
             f"{label}: {m['violations']['count']} collisions, {m['goal_reached']['count']} reached",
@@ -100,7 +79,7 @@ def main() -> None:
 
     rows.sort(key=order)
     n = args.trajectories
-    print(f"{args.config} · {n} trajectories per point · seed {base['simulation'].get('seed', 0)}\n")
+    print(f"{args.config} · {n} held-out trajectories per point · seed {base.get('seed_everything', 0)}\n")
     print(
         "| values | collisions (95 % CI) | goal reached (95 % CI) | time to goal | final distance | recovery "
         "| infeasible | off-Lyapunov |"

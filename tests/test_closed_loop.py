@@ -18,9 +18,9 @@ CONFIGS = Path(__file__).parent.parent / "configs"
 
 
 def config_layer(name, **changes):
-    config = load_config(CONFIGS / f"{name}.yaml")
-    config["layer"].update(changes)
-    return SafetyLayer.from_config(config["layer"])
+    layer = load_config(CONFIGS / f"{name}.yaml")["model"]["layer"]
+    layer.update(changes)
+    return SafetyLayer.from_config(layer)
 
 
 def row_values(res):
@@ -176,13 +176,13 @@ def test_safety_filter_config_has_no_collision_in_1000_paths():
     the goal-seeking nominal controller (alone it collides), 1,000 paths of 8 s."""
     config = load_config(CONFIGS / "car_three_obstacles_filter.yaml")
     experiment = Experiment.from_config(config)
-    assert experiment.trajectories == 1000 and experiment.T == 8.0
-    _, metrics = experiment.run(progress=False)
+    assert config["data"]["test_episodes"] == 1000 and experiment.T == 8.0
+    _, metrics = experiment.held_out(1000)
     assert metrics["violations"]["count"] == 0 and metrics["violations"]["ci95"][1] < 0.004
     assert metrics["goal_reached"]["rate"] >= 0.95
     print(metrics["goal_reached"], metrics["step_rates"])
     # the nominal controller alone collides
-    nominal = experiment.controller.nominal
+    nominal = experiment.nominal
     alone = simulate(
         experiment.layer.system,
         nominal,

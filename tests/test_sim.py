@@ -88,5 +88,5 @@ def test_simulate_validates_inputs():
     system = ChainOfIntegrators(2)
     with pytest.raises(ValueError, match=r"x0 must have shape \(B, 2\)"):
         simulate(system, zero_control, torch.zeros(3, 1, dtype=D), 1.0, 0.1)
-    with pytest.raises(ValueError, match="T and dt must be floats > 0"):
+    with pytest.raises(ValueError, match="dt must be a float > 0"):
         simulate(system, zero_control, torch.zeros(3, 2, dtype=D), 1.0, 0.0)

@@ -1,0 +1,231 @@
+"""The closed-loop step in training, measured side by side in one run (float64, CPU).
+
+    python benchmarks/rollout.py [--periods 100] [--memory]
+
+1. **Throughput**: closed-loop steps per second (batch × periods / s) of `hdsc_torch.sim.rollout`, without
+   gradients (`torch.no_grad`) and with them (forward and backward of the training loss), for the
+   three-obstacle car (configs/car_three_obstacles.yaml, batch 32 and 256) and the elastic pendulum
+   (configs/elastic_pendulum.yaml, batch 32, 4 RK4 sub-steps per period).
+2. **Where a step's time goes**: the share of the forward time spent in the towers (`SafetyLayer._rows`),
+   the QP (`SafetyLayer._solve_qp`, elastic re-solves included), the integrator (`Integrator.step`) and
+   the rest (target, masks, bookkeeping), car, batch 256, without gradients.
+3. **The QP on real closed-loop states**: the QPs the three-obstacle car's layer posed during a rollout
+   (batch 1024, 8 rows, 3 variables), solved again by the exact backend and by qpth (its default settings,
+   `QPFunction()`, and the package's qpth backend), forward and forward + backward, and the accuracy of
+   each against quadprog.
+4. With `--memory`: the peak resident memory of one 8 s car training rollout (800 periods, batch 256,
+   forward + backward) without and with checkpointing (windows of 100 periods), each in a fresh process.
+"""
+
+from __future__ import annotations
+
+import argparse
+import resource
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # runs from a checkout without installing
+
+from hdsc_torch import qp
+from hdsc_torch.experiment import load_config
+from hdsc_torch.integrators import Integrator
+from hdsc_torch.layer import SafetyLayer
+from hdsc_torch.qp.testing import quadprog_reference
+from hdsc_torch.training import SafetyLearner
+
+ROOT = Path(__file__).resolve().parents[1]
+D = torch.float64
+
+
+def learner(name: str) -> SafetyLearner:
+    return SafetyLearner(**load_config(ROOT / "configs" / f"{name}.yaml")["model"])
+
+
+def throughput(m: SafetyLearner, batch: int, periods: int, grad: bool, checkpoint_every: int | None) -> float:
+    ids = torch.arange(batch)
+    x0, noise = m.experiment.episodes(ids, spread=False)
+    noise = noise[:periods]
+    start = time.perf_counter()
+    if grad:
+        traj = m.experiment.rollout(x0, noise, checkpoint_every=checkpoint_every)
+        m.loss_terms(traj)["total"].backward()
+    else:
+        with torch.no_grad():
+            m.experiment.rollout(x0, noise)
+    return batch * periods / (time.perf_counter() - start)
+
+
+def shares(m: SafetyLearner, batch: int, periods: int) -> dict[str, float]:
+    """Forward time split between towers, QP, integrator and the rest (no gradients)."""
+    spent = {"towers": 0.0, "QP": 0.0, "integrator": 0.0}
+    originals = {"towers": SafetyLayer._rows, "QP": SafetyLayer._solve_qp, "integrator": Integrator.step}
+
+    def timed(key):
+        fn = originals[key]
+
+        def wrapper(*args, **kwargs):
+            t0 = time.perf_counter()
+            out = fn(*args, **kwargs)
+            spent[key] += time.perf_counter() - t0
+            return out
+
+        return wrapper
+
+    SafetyLayer._rows, SafetyLayer._solve_qp, Integrator.step = (
+        timed("towers"),
+        timed("QP"),
+        timed("integrator"),
+    )
+    try:
+        start = time.perf_counter()
+        throughput(m, batch, periods, grad=False, checkpoint_every=None)
+        total = time.perf_counter() - start
+    finally:
+        SafetyLayer._rows, SafetyLayer._solve_qp, Integrator.step = (
+            originals["towers"],
+            originals["QP"],
+            originals["integrator"],
+        )
+    out = {k: v / total for k, v in spent.items()}
+    out["rest"] = 1.0 - sum(out.values())
+    out["ms_per_period"] = 1e3 * total / periods
+    return out
+
+
+def real_qps(m: SafetyLearner, batch: int, periods: int):
+    """The (Q, q, G, h) the layer passed to `qp.solve` at every `periods // 8`-th period of a rollout."""
+    captured, original = [], qp.solve
+    count = {"n": 0}
+
+    def capture(Q, q, G, h, *args, **kwargs):
+        if count["n"] % max(1, periods // 8) == 0 and q.shape[0] == batch:
+            captured.append(tuple(t.detach().clone() for t in (Q, q, G, h)))
+        count["n"] += 1
+        return original(Q, q, G, h, *args, **kwargs)
+
+    import hdsc_torch.layer as layer_module
+
+    layer_module.qp.solve = capture
+    try:
+        throughput(m, batch, periods, grad=False, checkpoint_every=None)
+    finally:
+        layer_module.qp.solve = original
+    return captured
+
+
+def time_qp(fn, inputs, rounds: int, grad: bool) -> float:
+    times = []
+    for _ in range(rounds):
+        total = 0.0
+        for Q, q, G, h in inputs:
+            args = [t.clone().requires_grad_(grad) for t in (Q, q, G, h)]
+            t0 = time.perf_counter()
+            z = fn(*args)
+            if grad:
+                z.sum().backward()
+            total += time.perf_counter() - t0
+        times.append(total / len(inputs))
+    return statistics.median(times)
+
+
+def memory_case(checkpoint_every: str) -> None:
+    """Child process: one 8 s car training rollout at batch 256; prints the peak RSS growth in MB."""
+    m = learner("car_three_obstacles")
+    ck = None if checkpoint_every == "none" else int(checkpoint_every)
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    t0 = time.perf_counter()
+    traj = m.rollout(torch.arange(256), False, ck)
+    m.loss_terms(traj)["total"].backward()
+    seconds = time.perf_counter() - t0
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    print(f"{(peak - before) / 1024:.0f} {peak / 1024:.0f} {seconds:.1f}")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--periods", type=int, default=100, help="periods per throughput measurement")
+    ap.add_argument("--memory", action="store_true", help="also measure the peak memory (two 8 s rollouts)")
+    ap.add_argument("--memory-child", help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.memory_child:
+        memory_case(args.memory_child)
+        return
+    print(f"torch {torch.__version__}, float64, CPU, {torch.get_num_threads()} threads\n")
+    car, pend = learner("car_three_obstacles"), learner("elastic_pendulum")
+    print("## Throughput (closed-loop steps per second = batch × periods / s)\n")
+    print("| system | batch | no gradients | with gradients (fwd+bwd) | ms per period with gradients |")
+    print("|---|---|---|---|---|")
+    for name, m, batch, periods in (
+        ("car, 3 obstacles", car, 32, args.periods),
+        ("car, 3 obstacles", car, 256, args.periods),
+        ("pendulum", pend, 32, max(20, args.periods // 2)),
+    ):
+        throughput(m, batch, 5, False, None)  # warm-up
+        fwd = throughput(m, batch, periods, False, None)
+        both = throughput(m, batch, periods, True, None)
+        print(f"| {name} | {batch} | {fwd:,.0f} | {both:,.0f} | {1e3 * batch / both:.1f} |")
+    print("\n## Where a forward step's time goes (car, batch 256, no gradients)\n")
+    s = shares(car, 256, args.periods)
+    print("| towers | QP | integrator | rest | ms per period |")
+    print("|---|---|---|---|---|")
+    print(
+        f"| {100 * s['towers']:.0f} % | {100 * s['QP']:.0f} % | {100 * s['integrator']:.0f} % | "
+        f"{100 * s['rest']:.0f} % | {s['ms_per_period']:.2f} |"
+    )
+    print("\n## The QP on real closed-loop states (three-obstacle car, batch 1024, per call)\n")
+    inputs = real_qps(car, 1024, 400)
+    from qpth.qp import QPFunction
+
+    e = torch.empty(0, dtype=D)
+
+    def exact(Q, q, G, h):
+        return qp.solve(Q, q, G, h, backend="exact").z
+
+    def qpth_backend(Q, q, G, h):
+        return qp.solve(Q, q, G, h, backend="qpth").z
+
+    def qpth_default(Q, q, G, h):
+        return QPFunction()(Q, q, G, h, e, e)
+
+    ref = [quadprog_reference(*inp)[0] for inp in inputs]
+    print(
+        f"{len(inputs)} batches of {inputs[0][1].shape[0]} QPs, {inputs[0][2].shape[1]} rows, "
+        f"{inputs[0][1].shape[1]} variables\n"
+    )
+    print("| solver | forward (ms) | forward+backward (ms) | × exact (f+b) | max ‖z − z_quadprog‖∞ |")
+    print("|---|---|---|---|---|")
+    rows = []
+    for label, fn in (
+        ("exact", exact),
+        ("qpth (QPFunction(), defaults)", qpth_default),
+        ("qpth backend", qpth_backend),
+    ):
+        f = time_qp(fn, inputs, 3, False)
+        fb = time_qp(fn, inputs, 3, True)
+        with torch.no_grad():
+            err = max(
+                float((fn(*inp).double() - torch.as_tensor(r)).abs().nan_to_num(float("inf")).max())
+                for inp, r in zip(inputs, ref, strict=True)
+            )
+        rows.append((label, f, fb, err))
+    for label, f, fb, err in rows:
+        print(f"| {label} | {1e3 * f:.2f} | {1e3 * fb:.2f} | {fb / rows[0][2]:.1f} | {err:.1e} |")
+    if args.memory:
+        print("\n## Peak memory of one 8 s car training rollout (800 periods, batch 256, fwd+bwd)\n")
+        print("| checkpointing | peak RSS growth in the rollout (MB) | process peak RSS (MB) | seconds |")
+        print("|---|---|---|---|")
+        for ck in ("none", "100"):
+            out = subprocess.run(
+                [sys.executable, __file__, "--memory-child", ck], capture_output=True, text=True, check=True
+            ).stdout.split()
+            label = "whole graph" if ck == "none" else f"windows of {ck} periods"
+            print(f"| {label} | {out[0]} | {out[1]} | {out[2]} |")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,442 @@
+"""Learning a safety layer through batched stochastic closed-loop rollouts (PyTorch Lightning).
+
+`SafetyLearner` wraps a `SafetyLayer` (composition: the layer knows nothing of Lightning) and, optionally,
+a policy network π_θ(x) that gives the layer its u_ref. Each training step draws a batch of *episodes* —
+an episode id fixes, through a generator seeded by (seed, id), the initial state (x0 plus a uniform
+perturbation of half-width `x0_spread`) and the whole Brownian path — rolls them out with gradients
+(`hdsc_torch.sim.rollout`, pathwise: the increments are fixed, x carries gradients) and takes one step of
+Adam on the loss below. Episode ids are the data (`EpisodeData`): training ids 0, 1, …; validation and test
+ids are fixed, held out, and start from x0 exactly.
+
+**The loss** (every term a mean over the batch; d(x) = ‖x_I − g‖ the goal distance of `Goal`, d₀ = d(x0)):
+
+| term | value | default weight |
+|---|---|---|
+| `goal` | d(x_S)/d₀, the final distance | 1 |
+| `goal_integral` | (1/S) Σ_k d(x_k)/d₀, its time integral over T | 1 |
+| `effort` | (1/S) Σ_k ‖u_k ⊘ ū‖², ū the half-width of the box | 0.01 |
+| `barrier` | Σ_j relu(m − softmin_k h_j(x_k)) / m, softmin at temperature m/4 | 100 |
+| `elastic` | (1/S) Σ_k Σ_j the normalised violation of hard row j (elastic solves) | 100 |
+| `recovery` | (1/S) Σ_k Σ_j log(1 + relu(−min_i ψ_i^j)) | 10 |
+| `slack` | (1/S) Σ_k log(1 + |δ_k|) | 0.1 |
+
+Safety terms (h, the elastic violations, the broken levels) dominate the task terms; they are put on h and
+ψ, never on γ/ψ, whose gradient blows up at the boundary. The gains stay positive through their log
+parametrisation; d is free. Gradients are clipped to `grad_clip` (norm logged), and a step whose gradient is
+not finite is skipped on every rank alike (the flag is all-reduced), so DDP never hangs.
+
+**Modes**: (a) `policy: null` — only the layer's gains, u_ref = 0 (or a fixed `nominal` controller);
+(b) `policy: {hidden: [64, 64]}` — an MLP gives u_ref (scaled into the box by tanh), trained jointly with
+the gains or, with `train_layer: false`, against a frozen layer.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+import pytorch_lightning as pl
+import torch
+from pytorch_lightning.plugins.io import TorchCheckpointIO
+
+from hdsc_torch._io import write_atomic, write_text_atomic
+from hdsc_torch.evaluation import closed_loop_metrics
+from hdsc_torch.experiment import (
+    TEST_EPISODES,
+    VAL_EPISODES,
+    Experiment,
+    check_count,
+    check_positive,
+    merge_rollouts,
+)
+from hdsc_torch.sim import Trajectory
+
+__all__ = ["LOSS_WEIGHTS", "AtomicCheckpointIO", "EpisodeData", "LayerExport", "SafetyLearner"]
+
+#: default weights of the loss terms (module docstring); safety dominates the task
+LOSS_WEIGHTS = {
+    "goal": 1.0,
+    "goal_integral": 1.0,
+    "effort": 0.01,
+    "barrier": 100.0,
+    "elastic": 100.0,
+    "recovery": 10.0,
+    "slack": 0.1,
+}
+
+
+class SafetyLearner(pl.LightningModule):
+    """Learn the gains of a safety layer (and optionally a policy) through closed-loop rollouts.
+
+    Args:
+        layer: the `SafetyLayer` configuration (`SafetyLayer.from_config`: system, barriers, lyapunov, Q, …).
+        task: the goal region (`Goal.from_config`: target, dims, tolerance, …).
+        x0: the nominal initial state (n floats); it must lie in every tower's domain.
+        x0_spread: half-widths (n floats) of the uniform perturbation of x0 in training episodes (default
+            0); a perturbed state outside a tower's domain is replaced by x0.
+        T, dt: horizon and control period (s).
+        integrator: `{method, substeps}` (default: the system's, `Integrator.for_system`).
+        nominal: a fixed nominal controller giving u_ref (`{class, kwargs}`, `hdsc_torch.controllers`).
+        policy: `{hidden: [sizes]}` for a trained policy network giving u_ref (mode b), or None.
+        train_layer: learn the layer's gains (False: a frozen layer, with a policy).
+        loss: weights of the loss terms, overriding `LOSS_WEIGHTS` key by key.
+        barrier_margin: m, the margin of the soft minimum of h in the `barrier` term.
+        lr, policy_lr: Adam learning rates of the gains and of the policy.
+        grad_clip: the gradient-norm clip.
+        checkpoint_every: periods per checkpointed window of the rollout (memory ∝ one window); None keeps
+            the whole graph.
+        truncate_every: the gradient reaches back at most this many periods (truncated backpropagation
+            through time, `hdsc_torch.sim.rollout`); None: exact gradients through the whole horizon.
+        state_grad_clip: clip, per trajectory, the norm of the gradient flowing back into each state
+            (`hdsc_torch.sim.rollout`); None: exact gradients.
+        seed: the global seed of the episodes (with the episode id it seeds each episode's generator).
+        figure_trajectories: how many validation trajectories the TensorBoard figures draw.
+    """
+
+    def __init__(
+        self,
+        layer: dict[str, Any],
+        task: dict[str, Any],
+        x0: list[float],
+        x0_spread: list[float] | None = None,
+        T: float = 8.0,
+        dt: float = 0.01,
+        integrator: dict[str, Any] | None = None,
+        nominal: dict[str, Any] | None = None,
+        policy: dict[str, Any] | None = None,
+        train_layer: bool = True,
+        loss: dict[str, float] | None = None,
+        barrier_margin: float = 0.1,
+        lr: float = 0.05,
+        policy_lr: float = 1e-3,
+        grad_clip: float = 10.0,
+        checkpoint_every: int | None = None,
+        truncate_every: int | None = None,
+        state_grad_clip: float | None = None,
+        seed: int = 0,
+        figure_trajectories: int = 7,
+    ):
+        super().__init__()
+        self.save_hyperparameters()
+        self.automatic_optimization = False
+        self.experiment = Experiment(layer, task, x0, x0_spread, T, dt, integrator, nominal, policy, seed)
+        self.layer, self.policy = self.experiment.layer, self.experiment.policy
+        if not train_layer and self.policy is None:
+            raise ValueError(
+                "model.train_layer must be true without a policy (nothing would be trained), got false"
+            )
+        self.train_layer = bool(train_layer)
+        self.layer.requires_grad_(self.train_layer)
+        unknown = sorted(set(loss or {}) - set(LOSS_WEIGHTS))
+        if unknown:
+            raise ValueError(
+                f"model.loss has unknown key {unknown[0]!r}; the keys are {sorted(LOSS_WEIGHTS)}"
+            )
+        self.weights = {**LOSS_WEIGHTS, **(loss or {})}
+        self.barrier_margin = check_positive("model.barrier_margin", barrier_margin)
+        self.lr, self.policy_lr = check_positive("model.lr", lr), check_positive("model.policy_lr", policy_lr)
+        self.grad_clip = check_positive("model.grad_clip", grad_clip)
+        if checkpoint_every is not None:
+            check_count("model.checkpoint_every", checkpoint_every)
+        if truncate_every is not None:
+            check_count("model.truncate_every", truncate_every)
+        self.checkpoint_every, self.truncate_every = checkpoint_every, truncate_every
+        self.state_grad_clip = (
+            None if state_grad_clip is None else check_positive("model.state_grad_clip", state_grad_clip)
+        )
+        self.figure_trajectories = check_count("model.figure_trajectories", figure_trajectories)
+        self._noise_fingerprint: float | None = None
+
+    def rollout(
+        self,
+        ids: torch.Tensor,
+        spread: bool,
+        checkpoint_every: int | None = None,
+        truncate_every: int | None = None,
+        state_grad_clip: float | None = None,
+    ) -> Trajectory:
+        """The differentiable rollout of the episodes `ids` (`hdsc_torch.sim.rollout`); exact gradients
+        unless `truncate_every` or `state_grad_clip` say otherwise."""
+        x0, noise = self.experiment.episodes(ids, spread)
+        if self._noise_fingerprint is None and spread:
+            self._noise_fingerprint = float(noise.sum())
+        return self.experiment.rollout(
+            x0,
+            noise,
+            checkpoint_every=checkpoint_every,
+            truncate_every=truncate_every,
+            state_grad_clip=state_grad_clip,
+        )
+
+    # -- the loss -------------------------------------------------------------------------------------
+    def loss_terms(self, traj: Trajectory) -> dict[str, torch.Tensor]:
+        """The documented loss terms (scalars) and their weighted sum `total`."""
+        d = self.experiment.goal.distance(traj.x)  # (S + 1, B)
+        d0 = d[0].clamp_min(1e-6)
+        radius = torch.where(
+            torch.isfinite(self.layer.u_lo) & torch.isfinite(self.layer.u_hi),
+            (self.layer.u_hi - self.layer.u_lo) / 2,
+            1.0,
+        )
+        m, tau = self.barrier_margin, self.barrier_margin / 4
+        terms = {
+            "goal": (d[-1] / d0).mean(),
+            "goal_integral": (d[1:] / d0).mean(),
+            "effort": ((traj.u / radius) ** 2).sum(dim=2).mean(),
+            "barrier": traj.x.new_zeros(()),
+            "elastic": traj.elastic.sum(dim=2).mean(),
+            "recovery": torch.log1p(torch.relu(-traj.margin)).sum(dim=2).mean(),
+            "slack": torch.log1p(traj.delta.abs()).mean(),
+        }
+        if traj.h.shape[2]:
+            soft_min = -tau * torch.logsumexp(-traj.h / tau, dim=0)  # (B, K)
+            terms["barrier"] = (torch.relu(m - soft_min) / m).sum(dim=1).mean()
+        terms["total"] = sum(self.weights[k] * v for k, v in terms.items())
+        return terms
+
+    def rates(self, traj: Trajectory) -> dict[str, float]:
+        """Violation and goal-reached rates over the batch, and per-period step rates."""
+        running = traj.alive.sum().clamp_min(1)
+        violated = (traj.h <= 0).any(dim=2).any(dim=0)
+        reached = self.experiment.goal.reached(traj.x).any(dim=0)
+        f = traj.flags
+        return {
+            "violation_rate": float(violated.double().mean()),
+            "goal_reached_rate": float(reached.double().mean()),
+            "infeasible_rate": float((~f["feasible"] & traj.alive).sum() / running),
+            "recovery_rate": float(f["recovery"].sum() / running),
+            "off_lyapunov_rate": float((~f["lyapunov_in_domain"] & traj.alive).sum() / running),
+        }
+
+    # -- Lightning ------------------------------------------------------------------------------------
+    def configure_optimizers(self):
+        groups = []
+        if self.train_layer:
+            groups.append({"params": list(self.layer.parameters()), "lr": self.lr})
+        if self.policy is not None:
+            groups.append({"params": list(self.policy.parameters()), "lr": self.policy_lr})
+        return torch.optim.Adam(groups)
+
+    def training_step(self, batch: torch.Tensor, batch_idx: int) -> torch.Tensor:
+        opt = self.optimizers()
+        traj = self.rollout(batch, True, self.checkpoint_every, self.truncate_every, self.state_grad_clip)
+        terms = self.loss_terms(traj)
+        opt.zero_grad()
+        self.manual_backward(terms["total"])
+        params = [p for group in opt.param_groups for p in group["params"]]
+        grads = [p.grad for p in params if p.grad is not None]
+        nonfinite = sum(int((~torch.isfinite(g)).sum()) for g in grads)
+        flag = torch.tensor(float(nonfinite > 0), device=self.device)
+        flag = self.trainer.strategy.reduce(flag, reduce_op="max")  # every rank skips alike
+        norm = (
+            torch.nn.utils.clip_grad_norm_(params, self.grad_clip)
+            if nonfinite == 0
+            else torch.tensor(math.inf)
+        )
+        if float(flag) == 0.0:
+            opt.step()
+        else:
+            opt.zero_grad()
+        B = batch.shape[0]
+        self.log_dict({f"train/{k}": v.detach() for k, v in terms.items()}, batch_size=B)
+        self.log_dict({f"train/{k}": v for k, v in self.rates(traj).items()}, batch_size=B)
+        self.log("train/grad_norm", float(norm), batch_size=B)
+        self.log("train/nonfinite_grads", float(nonfinite), batch_size=B)
+        self.log("train/skipped_step", float(flag), batch_size=B)
+        return terms["total"].detach()
+
+    def on_train_batch_end(self, outputs, batch, batch_idx) -> None:
+        self._log_gains()
+
+    def validation_step(self, batch: torch.Tensor, batch_idx: int) -> None:
+        with torch.inference_mode(False), torch.no_grad():
+            traj = self.rollout(batch.clone(), False, None)
+            terms = self.loss_terms(traj)
+        B = batch.shape[0]
+        self.log("val/objective", terms["total"], batch_size=B, sync_dist=True, prog_bar=True)
+        self.log_dict({f"val/{k}": v for k, v in terms.items() if k != "total"}, batch_size=B, sync_dist=True)
+        self.log_dict({f"val/{k}": v for k, v in self.rates(traj).items()}, batch_size=B, sync_dist=True)
+        if batch_idx == 0:
+            self._log_figures(traj)
+
+    def on_test_epoch_start(self) -> None:
+        self._test_rollouts: list = []
+        self._test_start = time.perf_counter()
+
+    def test_step(self, batch: torch.Tensor, batch_idx: int) -> None:
+        with torch.inference_mode(False):
+            self._test_rollouts.append(self.experiment.evaluate(batch.clone()))
+
+    def on_test_epoch_end(self) -> None:
+        metrics = closed_loop_metrics(merge_rollouts(self._test_rollouts), self.experiment.goal)
+        metrics["wall_seconds"] = time.perf_counter() - self._test_start
+        self.test_metrics = metrics
+        scalars = {
+            "test/violation_rate": metrics["violations"]["rate"],
+            "test/goal_reached_rate": metrics["goal_reached"]["rate"],
+        }
+        for key, value in metrics.get("step_rates", {}).items():
+            if key != "periods_running":
+                scalars[f"test/{key}_rate"] = value
+        self.log_dict(scalars)
+
+    # -- logging helpers ------------------------------------------------------------------------------
+    def gains(self) -> dict[str, float]:
+        """Every learnable gain of the layer as a positive value (exp of its log) or d."""
+        out = {}
+        for name, p in self.layer.named_parameters():
+            values = p.detach().exp() if "log_" in name else p.detach()
+            label = name.replace("log_", "")
+            for i, v in enumerate(values.flatten().tolist()):
+                out[f"{label}[{i}]" if values.numel() > 1 else label] = v
+        return out
+
+    def _log_gains(self) -> None:
+        if not self.train_layer:
+            return
+        self.log_dict({f"gains/{k}": v for k, v in self.gains().items()})
+        writer = _tensorboard(self)
+        if writer is not None and self.trainer.is_global_zero:
+            for name, p in self.layer.named_parameters():
+                values = p.detach().exp() if "log_" in name else p.detach()
+                writer.add_histogram(
+                    f"gains/{name.replace('log_', '')}", values.flatten().cpu(), self.global_step
+                )
+
+    def _log_figures(self, traj: Trajectory) -> None:
+        writer = _tensorboard(self)
+        if writer is None or not self.trainer.is_global_zero:
+            return
+        from hdsc_torch.figures import trajectory_figure
+
+        ex = self.experiment
+        fig = trajectory_figure(traj.x.cpu(), ex.dt, ex.goal, self.layer, self.figure_trajectories)
+        writer.add_figure("val/trajectories", fig, self.global_step)
+
+    def on_fit_end(self) -> None:
+        if self.trainer.world_size > 1:  # what each rank ended with, for checking DDP runs
+            out = Path(self.trainer.log_dir or ".") / "ranks"
+            out.mkdir(parents=True, exist_ok=True)
+            flat = torch.cat([p.detach().flatten().cpu() for p in self.parameters()])
+            payload = {"parameters": flat, "noise_fingerprint": self._noise_fingerprint}
+            write_atomic(out / f"rank{self.trainer.global_rank}.pt", lambda fh: torch.save(payload, fh))
+
+
+class EpisodeData(pl.LightningDataModule):
+    """Episode ids as the data: training ids 0 … train_episodes − 1 (reshuffled each epoch), validation ids
+    `VAL_EPISODES` + i, test ids `TEST_EPISODES` + i (`hdsc_torch.experiment`). Under DDP each rank gets its
+    own share of the ids, hence its own noise.
+
+    Args:
+        batch_size: episodes per training step.
+        train_episodes: episodes per training epoch.
+        val_episodes: held-out episodes of each validation (val/objective, which the checkpoint monitors).
+        test_episodes: held-out episodes of `test` (and of the before/after evaluation of `fit`).
+        eval_batch_size: episodes per validation / test batch.
+    """
+
+    def __init__(
+        self,
+        batch_size: int = 16,
+        train_episodes: int = 10_000,
+        val_episodes: int = 64,
+        test_episodes: int = 1000,
+        eval_batch_size: int = 250,
+    ):
+        super().__init__()
+        for name in ("batch_size", "train_episodes", "val_episodes", "test_episodes", "eval_batch_size"):
+            check_count(f"data.{name}", locals()[name])
+        self.batch_size, self.eval_batch_size = batch_size, eval_batch_size
+        self.train_episodes, self.val_episodes, self.test_episodes = (
+            train_episodes,
+            val_episodes,
+            test_episodes,
+        )
+
+    def _loader(self, start: int, count: int, batch: int, shuffle: bool):
+        ids = torch.arange(start, start + count, dtype=torch.int64)
+        return torch.utils.data.DataLoader(ids, batch_size=batch, shuffle=shuffle)
+
+    def train_dataloader(self):
+        return self._loader(0, self.train_episodes, self.batch_size, True)
+
+    def val_dataloader(self):
+        return self._loader(VAL_EPISODES, self.val_episodes, self.eval_batch_size, False)
+
+    def test_dataloader(self):
+        return self._loader(TEST_EPISODES, self.test_episodes, self.eval_batch_size, False)
+
+
+class AtomicCheckpointIO(TorchCheckpointIO):
+    """Checkpoints written through a temporary file and a rename: a run killed mid-write leaves the previous
+    checkpoint intact, never a half-written one."""
+
+    def save_checkpoint(
+        self, checkpoint: dict[str, Any], path: str | os.PathLike, storage_options=None
+    ) -> None:
+        write_atomic(path, lambda fh: torch.save(checkpoint, fh))
+
+
+class LayerExport(pl.Callback):
+    """Before fit: the held-out metrics of the initial layer. After fit: write the learned layer with
+    `SafetyLayer.save` next to the checkpoints, its held-out metrics, and print the path and both."""
+
+    def on_fit_start(self, trainer: pl.Trainer, pl_module: SafetyLearner) -> None:
+        self.before = self._held_out(trainer, pl_module) if trainer.is_global_zero else None
+
+    def on_fit_end(self, trainer: pl.Trainer, pl_module: SafetyLearner) -> None:
+        if not trainer.is_global_zero:
+            return
+        directory = Path(
+            trainer.checkpoint_callback.dirpath if trainer.checkpoint_callback else trainer.log_dir
+        )
+        path = directory / "safety_layer.pt"
+        pl_module.layer.save(path)
+        after = self._held_out(trainer, pl_module)
+        report = {"layer": str(path), "before": self.before, "after": after, "gains": pl_module.gains()}
+        import json
+
+        write_text_atomic(directory / "fit_metrics.json", json.dumps(report, indent=2) + "\n")
+        print(f"\nlearned safety layer written to {path}")
+        print(_before_after(self.before, after))
+
+    @staticmethod
+    def _held_out(trainer: pl.Trainer, pl_module: SafetyLearner) -> dict[str, Any]:
+        data = trainer.datamodule
+        n = data.test_episodes if data is not None else 1000
+        batch = data.eval_batch_size if data is not None else 250
+        was_training = pl_module.training
+        pl_module.eval()
+        with torch.inference_mode(False):
+            _, metrics = pl_module.experiment.held_out(n, batch)
+        pl_module.train(was_training)
+        return metrics
+
+
+def _before_after(before: dict[str, Any] | None, after: dict[str, Any]) -> str:
+    def row(name: str, m: dict[str, Any] | None) -> str:
+        if m is None:
+            return f"| {name} | — | — | — | — | — | — |"
+        v, g, r = m["violations"], m["goal_reached"], m.get("step_rates", {})
+        t = m["time_to_goal"]["mean"]
+        return (
+            f"| {name} | {v['count']}/{m['trajectories']} (≤ {100 * v['ci95'][1]:.2f} %) | "
+            f"{g['count']}/{m['trajectories']} ({100 * g['ci95'][0]:.1f}–{100 * g['ci95'][1]:.1f} %) | "
+            f"{'—' if t is None else f'{t:.2f} s'} | {m['final_distance']['mean']:.3f} | "
+            f"{100 * r.get('infeasible', 0):.2f} % | {100 * r.get('recovery', 0):.2f} % |"
+        )
+
+    head = (
+        "| held-out | collisions (95 % upper) | goal reached (95 % CI) | time to goal | final distance "
+        "| infeasible | recovery |"
+    )
+    return "\n".join([head, "|---|---|---|---|---|---|---|", row("before", before), row("after", after)])
+
+
+def _tensorboard(module: pl.LightningModule):
+    logger = module.logger
+    experiment = getattr(logger, "experiment", None) if logger is not None else None
+    return experiment if hasattr(experiment, "add_histogram") else None

@@ -1,0 +1,332 @@
+"""Learning through rollouts: rollout gradients against finite differences, the noise, reproducibility, the
+smoke run end to end (TensorBoard, checkpoints, the learned layer in another process), DDP, resuming a
+killed run, mode (b), and configuration errors raised before training."""
+
+import json
+import math
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+import train
+from hdsc_torch.experiment import TEST_EPISODES, load_config
+from hdsc_torch.training import SafetyLearner
+
+ROOT = Path(__file__).parent.parent
+SMOKE = ROOT / "configs" / "smoke.yaml"
+D = torch.float64
+
+CHAIN_LAYER = {
+    "system": {"class": "ChainOfIntegrators", "kwargs": {"order": 2, "sigma": 0.2}},
+    "barriers": [
+        {
+            "function": {
+                "class": "Ball",
+                "kwargs": {"center": [0.0], "radius": 1.0, "dims": [0], "safe": "inside"},
+            },
+            "relative_degree": 2,
+            "gamma": [0.5, 0.5],
+            "alpha": [2.0, 2.0],
+        }
+    ],
+    "lyapunov": {
+        "function": {"class": "QuadraticLyapunov", "kwargs": {"goal": [0.8], "dims": [0], "weight": 0.5}},
+        "relative_degree": 2,
+        "upsilon": [1.0],
+        "beta": [1.0],
+        "d": 0.5,
+    },
+    "Q": [1.0],
+    "p": 10.0,
+    "u_lo": [-2.0],
+    "u_hi": [2.0],
+}
+
+
+def chain_learner(**kwargs):
+    """A double integrator that must stay in |x₀| < 1 and reach x₀ = 0.8: barrier and Lyapunov rows active."""
+    options = dict(
+        layer=CHAIN_LAYER,
+        task={"target": [0.8], "dims": [0], "tolerance": 0.05},
+        x0=[0.3, 0.5],
+        T=1.0,
+        dt=0.01,
+    )
+    options.update(kwargs)
+    return SafetyLearner(**options)
+
+
+def test_rollout_gradient_equals_central_finite_differences():
+    """d loss / d parameter through 100 closed-loop periods (barrier and Lyapunov rows active, elastic solves
+    included) against central differences with the same episodes (common random numbers)."""
+    m = chain_learner(checkpoint_every=25)
+    ids = torch.arange(6)
+    traj = m.rollout(ids, False, 25)
+    assert float(traj.elastic.sum()) > 0  # some periods were infeasible and solved elastically
+    m.loss_terms(traj)["total"].backward()
+    eps = 1e-5
+    for name, p in m.named_parameters():
+        for i in range(p.numel()):
+            with torch.no_grad():
+                p.view(-1)[i] += eps
+                plus = float(m.loss_terms(m.rollout(ids, False, None))["total"])
+                p.view(-1)[i] -= 2 * eps
+                minus = float(m.loss_terms(m.rollout(ids, False, None))["total"])
+                p.view(-1)[i] += eps
+            fd = (plus - minus) / (2 * eps)
+            ours = float(p.grad.view(-1)[i])
+            assert abs(ours - fd) <= 1e-2 * abs(fd) + 1e-8, (name, i, ours, fd)
+            assert abs(fd) > 1e-4, (name, i)  # every parameter matters here: the test can fail
+
+
+def test_rollout_noise_increments_have_variance_sigma2_dt():
+    m = chain_learner()
+    _, noise = m.experiment.episodes(torch.arange(400), spread=False)  # (S, B, substeps, w)
+    h = m.experiment.dt / m.experiment.integrator.substeps
+    var = float(noise.var())
+    n = noise.numel()
+    assert abs(var - h) < 4 * h * math.sqrt(2 / n), (var, h)
+    # the diffusion scales them by σ: the first period's change of the last state has variance σ² dt
+    x0, noise = m.experiment.episodes(torch.arange(4000), spread=False)
+    system = m.experiment.layer.system
+    x1 = m.experiment.integrator.step(system, x0, torch.zeros(4000, 1, dtype=D), m.experiment.dt, noise[0])
+    dv = x1[:, 1] - x0[:, 1]
+    assert abs(float(dv.var()) - 0.2**2 * 0.01) < 4 * 0.2**2 * 0.01 * math.sqrt(2 / 4000)
+
+
+def test_same_seed_gives_identical_rollouts_and_first_training_step(tmp_path):
+    a, b = chain_learner(), chain_learner()
+    ids = torch.arange(4)
+    ta, tb = a.rollout(ids, True, None), b.rollout(ids, True, None)
+    assert torch.equal(ta.x, tb.x) and torch.equal(ta.u, tb.u)
+    params = []
+    for run in range(2):
+        torch.manual_seed(0)
+        train.main(
+            [
+                "fit",
+                "--config",
+                str(SMOKE),
+                "--trainer.max_steps",
+                "1",
+                "--trainer.default_root_dir",
+                str(tmp_path / f"run{run}"),
+                "--trainer.logger",
+                "false",
+                "--data.test_episodes",
+                "2",
+                "--trainer.val_check_interval",
+                "1",
+                "--data.val_episodes",
+                "2",
+            ]
+        )
+        layer = torch.load(tmp_path / f"run{run}" / "checkpoints" / "safety_layer.pt", weights_only=True)
+        params.append(layer["state_dict"])
+    assert params[0].keys() == params[1].keys()
+    assert all(torch.equal(params[0][k], params[1][k]) for k in params[0])
+
+
+@pytest.fixture(scope="module")
+def smoke_run(tmp_path_factory):
+    """One `python train.py fit --config configs/smoke.yaml` in-process, shared by the tests below."""
+    root = tmp_path_factory.mktemp("smoke")
+    start = time.perf_counter()
+    train.main(["fit", "--config", str(SMOKE), "--trainer.default_root_dir", str(root)])
+    return root, time.perf_counter() - start
+
+
+def test_smoke_fit_writes_checkpoints_layer_and_before_after_metrics(smoke_run):
+    root, seconds = smoke_run
+    ckpt = root / "checkpoints"
+    assert (ckpt / "last.ckpt").is_file() and (ckpt / "safety_layer.pt").is_file()
+    report = json.loads((ckpt / "fit_metrics.json").read_text())
+    assert report["before"]["trajectories"] == report["after"]["trajectories"] == 16
+    assert report["gains"] != {} and seconds < 120
+    assert not list(ckpt.glob(".*tmp"))
+
+
+def test_test_subcommand_evaluates_held_out_episodes_from_the_last_checkpoint(smoke_run, capsys):
+    root, _ = smoke_run
+    train.main(
+        ["test", "--config", str(SMOKE), "--trainer.default_root_dir", str(root), "--ckpt_path", "last"]
+    )
+    files = sorted(root.glob("lightning_logs/version_*/test_metrics.json"))
+    metrics = json.loads(files[-1].read_text())
+    assert metrics["trajectories"] == 16 and "goal_reached" in metrics and "violations" in metrics
+    after = json.loads((root / "checkpoints" / "fit_metrics.json").read_text())["after"]
+    assert metrics["final_distance"] == after["final_distance"]  # the same held-out episodes, the same layer
+    assert "goal reached" in capsys.readouterr().out
+
+
+def test_tensorboard_holds_loss_scalars_gain_histograms_and_an_image(smoke_run):
+    root, _ = smoke_run
+    events = sorted((root / "lightning_logs").glob("version_*/events.out.tfevents.*"))
+    acc = EventAccumulator(str(events[0]), size_guidance={"scalars": 0, "histograms": 0, "images": 0})
+    acc.Reload()
+    tags = acc.Tags()
+    for name in (
+        "train/total",
+        "train/goal",
+        "train/barrier",
+        "train/elastic",
+        "train/grad_norm",
+        "val/objective",
+        "val/goal_reached_rate",
+        "train/infeasible_rate",
+        "train/recovery_rate",
+    ):
+        assert name in tags["scalars"], name
+    assert any(t.startswith("gains/") for t in tags["histograms"])
+    assert any(t.startswith("gains/") for t in tags["scalars"])
+    assert "val/trajectories" in tags["images"]
+    assert (root / "lightning_logs" / "version_0" / "hparams.yaml").is_file()
+
+
+def test_learned_layer_drives_an_independent_simulation_in_a_fresh_process(smoke_run):
+    """A plain Euler loop of the car written here, not hdsc_torch.sim, driven by the loaded layer."""
+    root, _ = smoke_run
+    script = f"""
+import math, torch
+from hdsc_torch import load_safety_layer
+layer = load_safety_layer({str(root / "checkpoints" / "safety_layer.pt")!r})
+x = torch.tensor([[0.0, 0.0, 0.0, 1.0]] * 8, dtype=torch.float64)
+g = torch.Generator().manual_seed(1)
+for _ in range(200):
+    u = layer(x)
+    assert torch.isfinite(u).all()
+    th, v = x[:, 2], x[:, 3]
+    dx = torch.stack([v * torch.sin(th), v * torch.cos(th), v * u[:, 0], u[:, 1]], 1)
+    noise = 0.1 * torch.randn(8, 2, generator=g, dtype=torch.float64) * math.sqrt(0.01)
+    x = x + 0.01 * dx + torch.stack([0 * v, 0 * v, v * noise[:, 0], noise[:, 1]], 1)
+print("ok", float(x[:, 1].mean()))
+"""
+    out = subprocess.run(
+        [sys.executable, "-c", script], capture_output=True, text=True, timeout=300, cwd=ROOT
+    )
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.startswith("ok")
+
+
+def fit_command(root, *extra):
+    """`python train.py fit` on the smoke config, writing under root."""
+    return [
+        sys.executable,
+        "train.py",
+        "fit",
+        "--config",
+        str(SMOKE),
+        "--trainer.default_root_dir",
+        str(root),
+        *extra,
+    ]
+
+
+def test_ddp_two_cpu_processes_end_with_identical_parameters_and_draw_different_noise(tmp_path):
+    cmd = fit_command(tmp_path, "--trainer.strategy=ddp", "--trainer.devices=2", "--trainer.accelerator=cpu")
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=ROOT)
+    assert out.returncode == 0, out.stderr[-3000:]
+    ranks = sorted(tmp_path.glob("lightning_logs/version_*/ranks/rank*.pt"))
+    assert len(ranks) == 2
+    r0, r1 = (torch.load(p, weights_only=True) for p in ranks)
+    assert torch.equal(r0["parameters"], r1["parameters"])
+    assert r0["noise_fingerprint"] != r1["noise_fingerprint"]
+    assert "distributed_backend=gloo" in out.stdout + out.stderr
+
+
+def test_a_killed_run_resumes_from_its_last_checkpoint(tmp_path):
+    cmd = fit_command(
+        tmp_path,
+        "--trainer.max_steps",
+        "200",
+        "--checkpoint.every_n_train_steps",
+        "1",
+        "--data.train_episodes",
+        "1000",
+    )
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    last = tmp_path / "checkpoints" / "last.ckpt"
+    deadline = time.time() + 300
+    step = 0
+    while time.time() < deadline and step < 3:
+        time.sleep(0.5)
+        if last.is_file():
+            try:
+                step = torch.load(last, weights_only=False)["global_step"]
+            except Exception:  # written atomically: this would be a failure of the atomic write
+                raise AssertionError("last.ckpt was unreadable while the run was writing it") from None
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert step >= 3
+    killed_at = torch.load(last, weights_only=False)["global_step"]
+    for path in (tmp_path / "checkpoints").glob("*.ckpt"):
+        torch.load(path, weights_only=False)  # every checkpoint file is whole
+    cmd2 = cmd[:]
+    cmd2[cmd2.index("200")] = str(killed_at + 2)
+    out = subprocess.run(
+        [*cmd2, "--ckpt_path", "last"], cwd=ROOT, capture_output=True, text=True, timeout=300
+    )
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert "Restoring states from the checkpoint" in out.stdout + out.stderr
+    assert torch.load(last, weights_only=False)["global_step"] == killed_at + 2
+
+
+def test_mode_b_trains_a_policy_against_a_frozen_layer(tmp_path):
+    m = chain_learner(policy={"hidden": [8]}, train_layer=False)
+    opt = m.configure_optimizers()
+    before_layer = {k: v.clone() for k, v in m.experiment.layer.state_dict().items()}
+    before_policy = [p.detach().clone() for p in m.experiment.policy.parameters()]
+    loss = m.loss_terms(m.rollout(torch.arange(4), True, None))["total"]
+    loss.backward()
+    opt.step()
+    assert all(torch.equal(v, m.experiment.layer.state_dict()[k]) for k, v in before_layer.items())
+    assert any(
+        not torch.equal(a, b) for a, b in zip(before_policy, m.experiment.policy.parameters(), strict=True)
+    )
+    u_ref = m.experiment.reference(torch.randn(16, 2, dtype=D) * 10)
+    assert bool((u_ref.abs() <= 2.0).all())  # the policy's reference lies in the box
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--data.trajectoriess", "5"], "trajectoriess"),
+        (["--model.dt", "fast"], "model.dt"),
+        (["--data.test_episodes", "0"], "data.test_episodes must be an int >= 1, got 0"),
+        (["--model.x0", "[3.0, 2.3, 0.0, 1.0]"], r"model.x0 must lie in every tower's domain"),
+        (["--model.x0", "[0.0, 0.0, 0.0, 30.0]"], r"model.x0 must lie in every tower's domain"),
+        (["--model.loss", "{goal: 1.0, goall: 2.0}"], "model.loss has unknown key 'goall'"),
+    ],
+)
+def test_bad_input_is_a_clear_error_before_training(tmp_path, args, message):
+    cmd = fit_command(tmp_path, *args)
+    out = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert out.returncode != 0
+    assert message in out.stderr or re.search(message, out.stderr), out.stderr[-2000:]
+    assert not (tmp_path / "checkpoints").exists()  # nothing was trained
+
+
+def test_training_keys_are_the_learner_arguments_the_experiment_does_not_take():
+    import inspect
+
+    from hdsc_torch.experiment import TRAINING_KEYS, Experiment
+
+    learner = set(inspect.signature(SafetyLearner.__init__).parameters) - {"self"}
+    experiment = set(inspect.signature(Experiment.__init__).parameters) - {"self"}
+    assert learner - experiment == TRAINING_KEYS and experiment <= learner
+
+
+def test_unknown_key_inside_the_layer_section_is_named(tmp_path):
+    config = load_config(SMOKE)
+    config["model"]["layer"]["lyapunov"]["upsilonn"] = [1.0]
+    with pytest.raises(ValueError, match="lyapunov tower has unknown key 'upsilonn'"):
+        SafetyLearner(**config["model"])
+    assert TEST_EPISODES > 0
