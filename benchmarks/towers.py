@@ -14,8 +14,11 @@ relative-degree check):
 
 Cases: the elastic two-link pendulum, r_b = 4, h = π² − θ₁² (batch 1 and 1024), and the chain of integrators
 with a non-linear barrier h = 1 − x₀² − ½ sin x₀ and state-dependent noise (ρ = 0.5), r = 1 … 6 at batch 1024
-(the reference up to r = 4). A last table times the fast engine's generated backward against autograd through
-the same generated forward. Times are medians over repetitions (a single run where one call takes seconds).
+(the reference up to r = 4). A third table times the fast engine's generated backward against autograd through
+the same generated forward. The last compares the coupled elastic arm (`ElasticArm`, r_b = 4, same h) written
+with ``torch.linalg.solve(D(θ), rhs)``, which the fast engine translates by Cramer's rule, against the same
+arm written with the closed-form 2 × 2 inverse (``--arm``: this table only). Times are medians over
+repetitions (a single run where one call takes seconds).
 """
 
 from __future__ import annotations
@@ -35,7 +38,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # runs from a chec
 from hdsc_torch import BarrierTower
 from hdsc_torch.classk import Cubic, Linear
 from hdsc_torch.engines import clear_cache
-from hdsc_torch.systems import ChainOfIntegrators, ElasticTwoLink
+from hdsc_torch.systems import ChainOfIntegrators, ElasticArm, ElasticTwoLink
 
 D = torch.float64
 
@@ -50,6 +53,11 @@ def chain_h(x: torch.Tensor) -> torch.Tensor:
 
 def pendulum_tower(engine: str) -> BarrierTower:
     return BarrierTower(ElasticTwoLink(), pendulum_h, 4, gamma=1.0, alpha=1.0, engine=engine)
+
+
+def arm_tower(engine: str, closed_form_inverse: bool) -> BarrierTower:
+    arm = ElasticArm(closed_form_inverse=closed_form_inverse)
+    return BarrierTower(arm, pendulum_h, 4, gamma=1.0, alpha=1.0, engine=engine)
 
 
 def chain_tower(r: int, engine: str) -> BarrierTower:
@@ -136,18 +144,65 @@ def fmt_s(seconds: float | None) -> str:
     return f"{seconds * 1e3:.2f} ms" if seconds < 1 else f"{seconds:.2f} s"
 
 
-def fmt_setup(seconds: dict[str, float]) -> str:
+def fmt_setup(seconds: dict[str, float], digits: int = 2) -> str:
     total = sum(seconds.values())
-    parts = ", ".join(f"{k} {v:.2f}" for k, v in seconds.items())
-    return f"{total:.2f} s ({parts})"
+    parts = ", ".join(f"{k} {v:.{digits}f}" for k, v in seconds.items())
+    return f"{total:.{digits}f} s ({parts})"
+
+
+def arm_section() -> None:
+    """The coupled arm written with ``torch.linalg.solve`` against the closed-form inverse, side by side.
+
+    The two fast towers are timed alternately, three rounds, and the best median of each is reported (the
+    two generated programs are nearly the same size, so round-to-round noise would otherwise decide).
+    """
+    x1024 = pendulum_states(1024)  # θ₁ ∈ [−1, 1], the rest small: inside the arm tower's domain too
+    towers, rows = {}, {}
+    for closed in (False, True):
+        setup(lambda closed=closed: arm_tower("fast", closed), x1024)  # the first set-up warms make_fx
+        fast, seconds, ops = setup(lambda closed=closed: arm_tower("fast", closed), x1024)
+        fast.evaluate(x1024)
+        ref = arm_tower("reference", closed)
+        ref.evaluate(x1024[:1])  # its first call runs the relative-degree check
+        towers[closed] = fast
+        rows[closed] = [seconds, ops, math.inf, math.inf, timed(forward(ref, x1024[:1]))]
+    for _ in range(3):
+        for closed, fast in towers.items():
+            rows[closed][2] = min(rows[closed][2], timed(forward(fast, x1024)))
+            rows[closed][3] = min(rows[closed][3], timed(forward_backward(fast, x1024)))
+    print("\n## Coupled elastic arm (ElasticArm), r_b = 4, h = π² − θ₁²: θ̈ by solve vs closed-form inverse")
+    print("fast engine at batch 1024; the reference (forward, batch 1) for scale; set-up, cache cleared\n")
+    head = (
+        f"| {'arm written with':<23} | {'ops':>4} | {'fast fwd':>9} | {'fast fwd+bwd':>12} "
+        f"| {'ref fwd (1)':>11} | set-up (s)"
+    )
+    print(head)
+    print("|" + "|".join("-" * len(c) for c in head.split("|")[1:-1]) + "|" + "-" * 52)
+    for closed, (seconds, ops, t_fwd, t_fb, r_fwd) in rows.items():
+        name = "closed-form 2×2 inverse" if closed else "torch.linalg.solve"
+        print(
+            f"| {name:<23} | {ops:>4} | {fmt_s(t_fwd):>9} | {fmt_s(t_fb):>12} | {fmt_s(r_fwd):>11} "
+            f"| {fmt_setup(seconds, digits=3)}"
+        )
+    ratio = rows[False][3] / rows[True][3]
+    print(
+        f"\nfast fwd+bwd, solve / closed form: {ratio:.2f}× (before solve was translated, this arm fell "
+        "back to the reference engine)"
+    )
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="skip the reference at batch 1024 (minutes)")
+    parser.add_argument(
+        "--arm", action="store_true", help="only the coupled-arm table (solve vs closed form)"
+    )
     args = parser.parse_args()
     torch.manual_seed(0)
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, float64, CPU, eager\n")
+    if args.arm:
+        arm_section()
+        return
 
     # -- pendulum r_b = 4 -------------------------------------------------------------------------------
     x1024 = pendulum_states(1024)
@@ -209,6 +264,8 @@ def main() -> None:
         program, params = tower._engine._artefact.rows, tower._engine._parameters()
         times = [timed(rows_forward_backward(fn, x, params)) for fn in (program, program.forward)]
         print(f"| {r:>2} | {fmt_s(times[0]):>17} | {fmt_s(times[1]):>23} |")
+
+    arm_section()
 
 
 if __name__ == "__main__":

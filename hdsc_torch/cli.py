@@ -26,7 +26,7 @@ from pytorch_lightning.cli import LightningCLI
 
 from hdsc_torch._io import write_text_atomic
 from hdsc_torch.experiment import summary
-from hdsc_torch.training import AtomicCheckpointIO, EpisodeData, LayerExport, SafetyLearner
+from hdsc_torch.training import AtomicCheckpointIO, EpisodeData, LastCheckpoint, LayerExport, SafetyLearner
 
 DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "configs" / "car_three_obstacles.yaml"
 SUBCOMMANDS = ("fit", "validate", "test", "predict")
@@ -41,12 +41,13 @@ class SafetyCLI(LightningCLI):
             {
                 "checkpoint.monitor": "val/objective",
                 "checkpoint.mode": "min",
-                "checkpoint.save_last": True,
+                "checkpoint.save_last": False,  # last.ckpt: `LastCheckpoint` (always the latest step)
                 "checkpoint.filename": "step{step}",
                 "checkpoint.auto_insert_metric_name": False,
             }
         )
         parser.add_lightning_class_args(LayerExport, "export")
+        parser.add_lightning_class_args(LastCheckpoint, "last_checkpoint")
         parser.link_arguments("seed_everything", "model.seed")
 
     def before_instantiate_classes(self) -> None:

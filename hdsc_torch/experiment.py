@@ -23,7 +23,7 @@ import math
 import os
 import re
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -240,10 +240,19 @@ class Experiment(nn.Module):
             self.layer.system, self.solve, x0, self.dt, noise, barriers, integrator=self.integrator, **options
         )
 
-    def evaluate(self, ids: torch.Tensor, *, progress: bool | None = False) -> Rollout:
-        """The evaluation rollout of the episodes `ids` from x0 (no gradients, flags, bridge estimate)."""
+    def evaluate(
+        self,
+        ids: torch.Tensor,
+        *,
+        progress: bool | None = False,
+        monitor: Sequence[Callable[[torch.Tensor], torch.Tensor]] | None = None,
+    ) -> Rollout:
+        """The evaluation rollout of the episodes `ids` from x0 (no gradients, flags, bridge estimate).
+
+        `monitor`: the safe sets {h_j > 0} the rollout measures (default: the layer's barrier functions);
+        a controller without barrier rows (CLF only) is measured against the safe sets of another."""
         x0, noise = self.episodes(ids, spread=False)
-        barriers = [t.function for t in self.layer.barriers]
+        barriers = [t.function for t in self.layer.barriers] if monitor is None else list(monitor)
         return simulate(
             self.layer.system,
             self.solve,
@@ -257,12 +266,18 @@ class Experiment(nn.Module):
         )
 
     def held_out(
-        self, n: int, batch: int = 250, *, progress: bool | None = False
+        self,
+        n: int,
+        batch: int = 250,
+        *,
+        progress: bool | None = False,
+        monitor: Sequence[Callable[[torch.Tensor], torch.Tensor]] | None = None,
     ) -> tuple[Rollout, dict[str, Any]]:
-        """Roll out the first `n` held-out test episodes in batches and measure them together."""
+        """Roll out the first `n` held-out test episodes in batches and measure them together (`monitor` as
+        in `evaluate`)."""
         start = time.perf_counter()
         ids = torch.arange(TEST_EPISODES, TEST_EPISODES + check_count("trajectories", n), dtype=torch.int64)
-        rollouts = [self.evaluate(chunk, progress=progress) for chunk in ids.split(batch)]
+        rollouts = [self.evaluate(chunk, progress=progress, monitor=monitor) for chunk in ids.split(batch)]
         roll = merge_rollouts(rollouts)
         metrics = closed_loop_metrics(roll, self.goal)
         metrics["wall_seconds"] = time.perf_counter() - start

@@ -53,7 +53,7 @@ from hdsc_torch import qp
 from hdsc_torch._config import check_keys, check_option
 from hdsc_torch._io import write_atomic
 from hdsc_torch.systems.base import ControlAffineSDE, build_system
-from hdsc_torch.towers import BarrierTower, LyapunovTower, build_tower
+from hdsc_torch.towers import BarrierTower, HOCBFTower, LyapunovTower, build_tower
 
 Mode = Literal["elastic", "strict"]
 LyapunovFallback = Literal["recover", "reference"]
@@ -154,7 +154,8 @@ class SafetyLayer(nn.Module):
 
     Args:
         system: the control-affine SDE all towers share.
-        barriers: one `BarrierTower` per safe set (the safe set is their intersection).
+        barriers: one `BarrierTower` (or `HOCBFTower`, the deterministic baseline) per safe set (the safe
+            set is their intersection); each gives one hard row.
         lyapunov: a `LyapunovTower` or None.
         Q: (m, m) positive-definite control weight, or (m,) its diagonal.
         p: weight of the Lyapunov slack δ (> 0).
@@ -173,7 +174,7 @@ class SafetyLayer(nn.Module):
     def __init__(
         self,
         system: ControlAffineSDE,
-        barriers: Sequence[BarrierTower],
+        barriers: Sequence[BarrierTower | HOCBFTower],
         lyapunov: LyapunovTower | None = None,
         Q: Sequence[float] | torch.Tensor | float = 1.0,
         p: float = 1000.0,
@@ -191,8 +192,10 @@ class SafetyLayer(nn.Module):
             raise ValueError(f"system must be a ControlAffineSDE, got {type(system).__name__}")
         barriers = list(barriers)
         for i, tower in enumerate(barriers):
-            if not isinstance(tower, BarrierTower):
-                raise ValueError(f"barriers[{i}] must be a BarrierTower, got {type(tower).__name__}")
+            if not isinstance(tower, BarrierTower | HOCBFTower):
+                raise ValueError(
+                    f"barriers[{i}] must be a BarrierTower or an HOCBFTower, got {type(tower).__name__}"
+                )
             if tower.system is not system:
                 raise ValueError(f"barriers[{i}] must be built for `system`, got a tower of another system")
         if lyapunov is not None:
@@ -488,14 +491,19 @@ class SafetyLayer(nn.Module):
         """Build a layer from plain data: `config` output, or the `layer:` section of a YAML config.
 
         Missing entries take the constructor's defaults; towers may be written as in `build_tower`. An
-        unknown key is an error that names it.
+        unknown key is an error that names it. A barrier entry is a stochastic `BarrierTower` unless it says
+        `kind: hocbf` (the deterministic `HOCBFTower` baseline: `alpha`, no `gamma`).
         """
         check_keys("layer", config, {"system", "barriers", "lyapunov", *_OPTIONS}, required=("system",))
         system = build_system(config["system"])
         barrier_configs = config.get("barriers") or []
         if not isinstance(barrier_configs, list):
             raise ValueError(f"layer.barriers must be a list of towers, got {type(barrier_configs).__name__}")
-        barriers = [build_tower({**c, "kind": "barrier"}, system) for c in barrier_configs]
+        for i, c in enumerate(barrier_configs):
+            kind = c.get("kind", "barrier") if isinstance(c, dict) else "barrier"
+            if kind not in ("barrier", "hocbf"):
+                raise ValueError(f"layer.barriers[{i}].kind must be 'barrier' or 'hocbf', got {kind!r}")
+        barriers = [build_tower({"kind": "barrier", **c}, system) for c in barrier_configs]
         lyap = config.get("lyapunov")
         lyapunov = None if lyap is None else build_tower({**lyap, "kind": "lyapunov"}, system)
         return cls(system, barriers, lyapunov, **{k: config[k] for k in _OPTIONS if k in config})

@@ -1,4 +1,4 @@
-"""Barrier and Lyapunov towers (`docs/theory.md` §3–4): from h or V₀ to one affine QP row.
+"""Barrier, HOCBF and Lyapunov towers (`docs/theory.md` §3–4): from h or V₀ to one affine QP row.
 
 **Barrier tower**, relative degree r_b ≥ 1, gains γ_0 … γ_{r_b−1} > 0 and class-K α_0 … α_{r_b−1}:
 
@@ -7,6 +7,14 @@
     ψ_{r_b}(x, u) = α_{r_b−1}(ψ_{r_b−1}) − 𝓛_u(γ_{r_b−1}/ψ_{r_b−1}) = a(x) + b(x)ᵀu ≥ 0.
 
 The state must lie in ∩C_i, i.e. ψ_i(x) > 0 for i < r_b. r_b = 1 is Clark's stochastic reciprocal CBF.
+
+**HOCBF tower** (the deterministic baseline of Xiao & Belta, zeroing form; `docs/theory.md` §3), relative
+degree r ≥ 1, class-K α_0 … α_{r−1}, no weights:
+
+    ψ_0 = h,   ψ_{i+1}(x) = L_f ψ_i + α_i(ψ_i),   ψ_r(x, u) = L_f ψ_{r−1} + L_G ψ_{r−1} u + α_{r−1}(ψ_{r−1}).
+
+It ignores Σ entirely (drift only, no Itô term) and certifies nothing under noise: a baseline to compare
+the stochastic tower with. Its hard row enters a `SafetyLayer` exactly like a barrier tower's.
 
 **Lyapunov tower**, relative degree r_l ≥ 1, margin d, weights υ_1 … υ_{r_l−1} > 0, class-K β_1 … β_{r_l−1},
 optional decay c ≥ 0:
@@ -50,7 +58,7 @@ Scalar = float | int | torch.Tensor
 
 
 class _Tower(nn.Module):
-    """What both towers share: the system, the root function, the chain of reciprocal steps, an engine.
+    """What the towers share: the system, the root function, the chain of steps, an engine.
 
     Satisfies `hdsc_torch.engines.TowerSpec`, the contract the engines are written against.
     """
@@ -67,7 +75,7 @@ class _Tower(nn.Module):
         weights: Sequence[Scalar] | Scalar,
         class_k: Sequence[ClassK | Scalar] | ClassK | Scalar,
         n_steps: int,
-        names: tuple[str, str, str],
+        names: tuple[str, str | None, str],
         engine: EngineName,
         dtype: torch.dtype,
     ):
@@ -87,8 +95,9 @@ class _Tower(nn.Module):
         #: h or V_0 as given; an nn.Module is registered, so that its parameters are part of the tower
         self.function = function
         self._root_name = root_name
-        w = _positive_vector(weights, n_steps, weight_name, dtype)
-        self.log_weights = nn.Parameter(w.log())
+        if weight_name is not None:  # an HOCBF tower has no weights
+            w = _positive_vector(weights, n_steps, weight_name, dtype)
+            self.log_weights = nn.Parameter(w.log())
         self.class_k = nn.ModuleList(_class_k_list(class_k, n_steps, classk_name, dtype))
         self._weight_name = weight_name
         self.engine_name = engine
@@ -177,11 +186,14 @@ class _Tower(nn.Module):
             "kind": self.kind,
             "function": self.function.config(),
             "relative_degree": self.relative_degree,
-            self._weight_name: self.weights().detach().tolist(),
-            "class_k": [k.config() for k in self.class_k],
-            "engine": self.engine_name,
-            "dtype": str(self.dtype).removeprefix("torch."),
         }
+        if self._weight_name is not None:  # an HOCBF tower has no weights
+            config[self._weight_name] = self.weights().detach().tolist()
+        config.update(
+            class_k=[k.config() for k in self.class_k],
+            engine=self.engine_name,
+            dtype=str(self.dtype).removeprefix("torch."),
+        )
         if self.d is not None:
             config.update(d=float(self.d.detach()), decay=self.decay)
         return config
@@ -277,6 +289,65 @@ class BarrierTower(_Tower):
         return [f"psi_{i}" for i in range(self.relative_degree)]
 
 
+class HOCBFTower(_Tower):
+    """Deterministic high-order CBF of relative degree r (Xiao & Belta's zeroing HOCBF), a baseline for the
+    stochastic `BarrierTower` (`docs/theory.md` §3, the HOCBF baseline); its top row is hard.
+
+        ψ_0 = h,   ψ_{i+1}(x) = L_f ψ_i + α_i(ψ_i)   (i < r − 1),
+        ψ_r(x, u) = L_f ψ_{r−1} + L_G ψ_{r−1} u + α_{r−1}(ψ_{r−1}) = a(x) + b(x)ᵀu ≥ 0,
+
+    with L_f ψ = ∇ψ·f and L_G ψ = ∇ψᵀG (B, m). Σ is ignored entirely (no Itô term): the rows are those of
+    the noiseless system at any noise level, and under noise they certify nothing. There are no weights γ_i:
+    the class-K gains are the only parameters.
+
+    Its domain is ∩C_i = {ψ_i ≥ 0, i < r} (a zeroing CBF: nothing is reciprocal, ψ_i = 0 is a valid
+    state); like the other towers, `evaluate` and the `SafetyLayer` use the open set {ψ_i > 0}, which
+    differs only on the boundary. In a `SafetyLayer` it is one more hard row, with the same domain mask and
+    recovery: b = L_G ψ_{r−1} is ∇_u of the rate of ψ_{r−1}, as for the stochastic tower.
+
+    Args:
+        system: the control-affine SDE (its Σ is not used).
+        h: callable (B, n) → (B,), the safe set {h ≥ 0}; an `nn.Module` h contributes its parameters.
+        relative_degree: r ≥ 1 (r = 1 is the ordinary CBF condition L_f h + L_G h u + α_0(h) ≥ 0).
+        alpha: r class-K modules α_0 … α_{r−1}, or floats k meaning `Linear(k)` (one is repeated).
+        engine: `"fast"` (default: derived symbolically with Σ = 0) or `"reference"` (autograd).
+        dtype: computation dtype, float64 by default.
+    """
+
+    kind = "hocbf"
+    d = None
+    decay = 0.0
+
+    def __init__(
+        self,
+        system: ControlAffineSDE,
+        h: Callable[[torch.Tensor], torch.Tensor],
+        relative_degree: int,
+        alpha: Sequence[ClassK | Scalar] | ClassK | Scalar = 1.0,
+        *,
+        engine: EngineName = "fast",
+        dtype: torch.dtype = torch.float64,
+    ):
+        r = relative_degree if isinstance(relative_degree, int) else 0
+        super().__init__(
+            system, h, relative_degree, None, alpha, max(r, 1), ("h", None, "alpha"), engine, dtype
+        )
+
+    def weights(self) -> torch.Tensor:
+        """No weights: an empty tensor (0,)."""
+        return next(self.class_k.parameters()).new_zeros(0)
+
+    def steps(self) -> list[tuple[None, ClassK]]:
+        """`[(None, α_i)]`, bottom to top: the HOCBF steps have no weights."""
+        return [(None, alpha) for alpha in self.class_k]
+
+    def _level_name(self, i: int) -> str:
+        return f"psi_{i}"
+
+    def _lie_names(self) -> list[str]:
+        return [f"psi_{i}" for i in range(self.relative_degree)]
+
+
 class LyapunovTower(_Tower):
     """Stochastic Lyapunov tower of relative degree r_l (`docs/theory.md` §4); its top row is relaxed.
 
@@ -364,11 +435,12 @@ def _class_k_list(values: Sequence[ClassK | Scalar] | ClassK | Scalar, n: int, n
     return [as_class_k(v, f"{name}[{i}]", dtype) for i, v in enumerate(values)]
 
 
-def build_tower(config: dict, system: ControlAffineSDE) -> BarrierTower | LyapunovTower:
-    """Rebuild a tower from `BarrierTower.config` / `LyapunovTower.config` (data only).
+def build_tower(config: dict, system: ControlAffineSDE) -> BarrierTower | HOCBFTower | LyapunovTower:
+    """Rebuild a tower from `BarrierTower.config` / `HOCBFTower.config` / `LyapunovTower.config` (data only).
 
     Also the form written by hand in YAML configs: `engine` and `dtype` may be left out, and the
     class-K functions may be given as `alpha`/`beta` (floats k for `Linear(k)` or `{class, kwargs}`).
+    `kind` is `"barrier"` (the default), `"hocbf"` (keys as for a barrier, without `gamma`) or `"lyapunov"`.
     """
     from hdsc_torch.classk import build_class_k
     from hdsc_torch.functions import build_function
@@ -376,13 +448,14 @@ def build_tower(config: dict, system: ControlAffineSDE) -> BarrierTower | Lyapun
     kind = config.get("kind", "barrier")
     check_option("kind", kind, TowerKind)
     common_keys = {"kind", "function", "relative_degree", "class_k", "engine", "dtype"}
-    known = common_keys | ({"gamma", "alpha"} if kind == "barrier" else {"upsilon", "beta", "d", "decay"})
+    own = {"barrier": {"gamma", "alpha"}, "hocbf": {"alpha"}, "lyapunov": {"upsilon", "beta", "d", "decay"}}
+    known = common_keys | own[kind]
     check_keys(f"{kind} tower", config, known, required=("function", "relative_degree"))
     dtypes = {"float64": torch.float64, "float32": torch.float32}
     if config.get("dtype", "float64") not in dtypes:
         raise ValueError(f"dtype must be one of {sorted(dtypes)}, got {config['dtype']!r}")
     dtype = dtypes[config.get("dtype", "float64")]
-    class_k = config.get("class_k", config.get("alpha" if kind == "barrier" else "beta", 1.0))
+    class_k = config.get("class_k", config.get("beta" if kind == "lyapunov" else "alpha", 1.0))
     if isinstance(class_k, list):
         class_k = [build_class_k(c, dtype) if isinstance(c, dict) else c for c in class_k]
     elif isinstance(class_k, dict):
@@ -394,6 +467,8 @@ def build_tower(config: dict, system: ControlAffineSDE) -> BarrierTower | Lyapun
     r = config["relative_degree"]
     if kind == "barrier":
         return BarrierTower(system, function, r, config.get("gamma", 1.0), class_k, **common)
+    if kind == "hocbf":
+        return HOCBFTower(system, function, r, class_k, **common)
     upsilon = config.get("upsilon", 1.0)
     if r == 1:
         upsilon, class_k = 1.0, 1.0

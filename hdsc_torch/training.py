@@ -54,7 +54,14 @@ from hdsc_torch.experiment import (
 )
 from hdsc_torch.sim import Trajectory
 
-__all__ = ["LOSS_WEIGHTS", "AtomicCheckpointIO", "EpisodeData", "LayerExport", "SafetyLearner"]
+__all__ = [
+    "LOSS_WEIGHTS",
+    "AtomicCheckpointIO",
+    "EpisodeData",
+    "LastCheckpoint",
+    "LayerExport",
+    "SafetyLearner",
+]
 
 #: default weights of the loss terms (module docstring); safety dominates the task
 LOSS_WEIGHTS = {
@@ -380,6 +387,28 @@ class AtomicCheckpointIO(TorchCheckpointIO):
         write_atomic(path, lambda fh: torch.save(checkpoint, fh))
 
 
+class LastCheckpoint(pl.Callback):
+    """Keep `last.ckpt` (next to the monitored checkpoints) the latest state: after every validation and at
+    the end of training, so that `--ckpt_path last` resumes where the run stopped.
+
+    Lightning 2.6's `ModelCheckpoint(save_last=True)` writes last.ckpt only when it also writes a top-k
+    checkpoint: after a validation that did not improve `val/objective`, last.ckpt stayed at an older step
+    (measured: a 30-step run left it at step 10). Writes go through the trainer's checkpoint IO (atomic)."""
+
+    def _save(self, trainer: pl.Trainer) -> None:
+        callback = trainer.checkpoint_callback
+        if callback is None or callback.dirpath is None:
+            return
+        trainer.save_checkpoint(Path(callback.dirpath) / "last.ckpt")  # every rank calls; rank 0 writes
+
+    def on_validation_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
+        if not trainer.sanity_checking:
+            self._save(trainer)
+
+    def on_train_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
+        self._save(trainer)
+
+
 class LayerExport(pl.Callback):
     """Before fit: the held-out metrics of the initial layer. After fit: write the learned layer with
     `SafetyLayer.save` next to the checkpoints, its held-out metrics, and print the path and both."""
@@ -419,21 +448,30 @@ class LayerExport(pl.Callback):
 def _before_after(before: dict[str, Any] | None, after: dict[str, Any]) -> str:
     def row(name: str, m: dict[str, Any] | None) -> str:
         if m is None:
-            return f"| {name} | — | — | — | — | — | — |"
+            return f"| {name} | — | — | — | — | — | — | — |"
         v, g, r = m["violations"], m["goal_reached"], m.get("step_rates", {})
         t = m["time_to_goal"]["mean"]
         return (
             f"| {name} | {v['count']}/{m['trajectories']} (≤ {100 * v['ci95'][1]:.2f} %) | "
             f"{g['count']}/{m['trajectories']} ({100 * g['ci95'][0]:.1f}–{100 * g['ci95'][1]:.1f} %) | "
             f"{'—' if t is None else f'{t:.2f} s'} | {m['final_distance']['mean']:.3f} | "
-            f"{100 * r.get('infeasible', 0):.2f} % | {100 * r.get('recovery', 0):.2f} % |"
+            f"{_steps(r, 'infeasible')} | {_steps(r, 'recovery')} | {_steps(r, 'off_lyapunov_domain')} |"
         )
 
     head = (
         "| held-out | collisions (95 % upper) | goal reached (95 % CI) | time to goal | final distance "
-        "| infeasible | recovery |"
+        "| infeasible steps | recovery steps | off-Lyapunov-domain steps |"
     )
-    return "\n".join([head, "|---|---|---|---|---|---|---|", row("before", before), row("after", after)])
+    rows = [row("before", before), row("after", after)]
+    return "\n".join([head, "|---|---|---|---|---|---|---|---|", *rows])
+
+
+def _steps(rates: dict[str, Any], key: str) -> str:
+    """A step rate as 'count / periods (rate)'."""
+    n = rates.get("periods_running", 0)
+    if not n:
+        return "—"
+    return f"{round(rates[key] * n)}/{n} ({rates[key]:.1e})"
 
 
 def _tensorboard(module: pl.LightningModule):

@@ -154,6 +154,16 @@ def test_smoke_fit_writes_checkpoints_layer_and_before_after_metrics(smoke_run):
     assert not list(ckpt.glob(".*tmp"))
 
 
+def test_last_checkpoint_is_the_latest_step_even_when_the_objective_did_not_improve(tmp_path):
+    """With `save_top_k: 0` Lightning's ModelCheckpoint writes nothing, not even last.ckpt (it writes last
+    only with a top-k checkpoint); `LastCheckpoint` keeps last.ckpt at the final step all the same."""
+    args = ["fit", "--config", str(SMOKE), "--trainer.default_root_dir", str(tmp_path)]
+    train.main([*args, "--checkpoint.save_top_k", "0"])
+    ckpt = tmp_path / "checkpoints"
+    assert [p.name for p in ckpt.glob("*.ckpt")] == ["last.ckpt"]
+    assert torch.load(ckpt / "last.ckpt", weights_only=False)["global_step"] == 3  # smoke: max_steps 3
+
+
 def test_test_subcommand_evaluates_held_out_episodes_from_the_last_checkpoint(smoke_run, capsys):
     root, _ = smoke_run
     train.main(
@@ -277,6 +287,44 @@ def test_a_killed_run_resumes_from_its_last_checkpoint(tmp_path):
     assert out.returncode == 0, out.stderr[-3000:]
     assert "Restoring states from the checkpoint" in out.stdout + out.stderr
     assert torch.load(last, weights_only=False)["global_step"] == killed_at + 2
+
+
+def test_a_step_with_non_finite_gradients_is_skipped(tmp_path):
+    """A loss whose gradient is NaN: the step is skipped (parameters unchanged), counted and logged."""
+    import pytorch_lightning as pl
+
+    from hdsc_torch.training import EpisodeData
+
+    m = chain_learner()
+    original = m.loss_terms
+
+    def poisoned(traj):
+        terms = original(traj)
+        terms["total"] = terms["total"] + 0.0 * torch.sqrt(-m.experiment.layer.lyapunov.d.abs() - 1.0)
+        return terms
+
+    m.loss_terms = poisoned
+    before = {k: v.clone() for k, v in m.state_dict().items()}
+    logged = {}
+
+    class Capture(pl.Callback):
+        def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx):
+            logged.update({k: float(v) for k, v in trainer.callback_metrics.items()})
+
+    # A skipped step does not advance `global_step`, so one epoch (2 batches) bounds the run.
+    trainer = pl.Trainer(
+        max_epochs=1,
+        logger=False,
+        enable_checkpointing=False,
+        enable_progress_bar=False,
+        limit_val_batches=0,
+        callbacks=[Capture()],
+        default_root_dir=tmp_path,
+    )
+    trainer.fit(m, datamodule=EpisodeData(batch_size=2, train_episodes=4, val_episodes=2, test_episodes=2))
+    assert trainer.global_step == 0
+    assert all(torch.equal(v, m.state_dict()[k]) for k, v in before.items())
+    assert logged["train/skipped_step"] == 1.0 and logged["train/nonfinite_grads"] > 0
 
 
 def test_mode_b_trains_a_policy_against_a_frozen_layer(tmp_path):

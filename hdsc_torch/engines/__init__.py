@@ -1,9 +1,9 @@
 """Tower engines: the evaluators that turn a tower's definition into its levels and top row.
 
-An engine is built from a `TowerSpec` — the contract below, which `BarrierTower` and `LyapunovTower`
-satisfy — and implements `evaluate(x, with_lie) -> TowerEvaluation` for a validated float state batch `x`
-(B, n) in the spec's dtype. Engines read nothing of a tower but the spec. Callers never see which engine
-runs.
+An engine is built from a `TowerSpec` — the contract below, which `BarrierTower`, `LyapunovTower` and
+`HOCBFTower` satisfy — and implements `evaluate(x, with_lie) -> TowerEvaluation` for a validated float
+state batch `x` (B, n) in the spec's dtype. Engines read nothing of a tower but the spec. Callers never see
+which engine runs.
 
 | engine        | what it does                                                                    |
 |---------------|---------------------------------------------------------------------------------|
@@ -25,7 +25,7 @@ if TYPE_CHECKING:
     from hdsc_torch.classk import ClassK
     from hdsc_torch.systems.base import ControlAffineSDE
 
-TowerKind = Literal["barrier", "lyapunov"]
+TowerKind = Literal["barrier", "lyapunov", "hocbf"]
 EngineName = Literal["fast", "reference"]
 
 __all__ = [
@@ -44,12 +44,14 @@ class TowerSpec(Protocol):
 
     Attributes:
         system: the SDE (f, G, Σ).
-        kind: `"barrier"` (ψ_0 = h) or `"lyapunov"` (χ_1 = d − 𝓛_0 V_0 − c V_0).
+        kind: `"barrier"` (ψ_0 = h, stochastic reciprocal steps), `"lyapunov"`
+            (χ_1 = d − 𝓛_0 V_0 − c V_0) or `"hocbf"` (ψ_0 = h, the deterministic steps
+            ψ_{i+1} = L_f ψ_i + α_i(ψ_i): Σ is ignored).
         relative_degree: r ≥ 1.
         dtype: the computation dtype (float64 by default).
         function: h or V_0 as given by the user (a callable (B, n) → (B,), possibly an `nn.Module`).
-        d: the Lyapunov margin (0-d tensor), None for a barrier tower.
-        decay: the Lyapunov decay rate c ≥ 0 (0.0 for a barrier tower).
+        d: the Lyapunov margin (0-d tensor), None for a barrier or HOCBF tower.
+        decay: the Lyapunov decay rate c ≥ 0 (0.0 for a barrier or HOCBF tower).
     """
 
     system: ControlAffineSDE
@@ -64,8 +66,9 @@ class TowerSpec(Protocol):
         """h(x) or V_0(x) (B,), shape- and dtype-checked."""
         ...
 
-    def steps(self) -> list[tuple[torch.Tensor, ClassK]]:
-        """`[(weight_i, class-K_i)]` of the reciprocal steps, bottom to top (γ_i, α_i or υ_i, β_i)."""
+    def steps(self) -> list[tuple[torch.Tensor | None, ClassK]]:
+        """`[(weight_i, class-K_i)]` of the steps, bottom to top (γ_i, α_i or υ_i, β_i); an `"hocbf"`
+        tower has no weights and gives `(None, α_i)`."""
         ...
 
 
@@ -75,10 +78,10 @@ class TowerEvaluation:
 
     Attributes:
         x: (B, n) the state, in the tower's dtype.
-        levels: (B, L) ψ_0 … ψ_{r_b−1} (barrier) or χ_1 … χ_{r_l−1} (Lyapunov).
+        levels: (B, L) ψ_0 … ψ_{r_b−1} (barrier, HOCBF) or χ_1 … χ_{r_l−1} (Lyapunov).
         a: (B,) and b: (B, m): the top row a + bᵀu (c, e for a Lyapunov tower).
-        lie_G: (B, P, m) L_G of each function below the top row (barrier ψ_0 … ψ_{r_b−1}; Lyapunov V_0,
-            χ_1 … χ_{r_l−1}) for the relative-degree check, or None when not requested.
+        lie_G: (B, P, m) L_G of each function below the top row (barrier and HOCBF ψ_0 … ψ_{r_b−1};
+            Lyapunov V_0, χ_1 … χ_{r_l−1}) for the relative-degree check, or None when not requested.
         grad_norm: (B, P) ‖∇‖ of the same functions, the scale of that check, or None.
     """
 

@@ -13,7 +13,9 @@ engine does the calculus once per *configuration* instead of once per call:
 
    where 𝓛_0φ = ∇φ·f + ½ Σ_j Σ_jᵀ∇²φ Σ_j differentiates through f(x) *and* Σ(x) (the symbols carry the state
    dependence, nothing is detached). Each level is derived from the previous level's expression; the
-   weights γ_i (υ_i), the class-K gains and d stay symbols (`hdsc_torch.engines._symbolic.derive`).
+   weights γ_i (υ_i), the class-K gains and d stay symbols (`hdsc_torch.engines._symbolic.derive`). The
+   deterministic HOCBF baseline (`kind="hocbf"`) is the same derivation with Σ = 0 and no reciprocal,
+   ψ_{i+1} = L_fψ_i + α_i(ψ_i): cheaper (no Hessian), and Σ is still captured, only for the capture check.
 3. **Code generation.** Common-subexpression elimination and one straight-line program of elementwise torch
    ops of the state columns and the parameter tensors (`hdsc_torch.engines._symbolic.codegen`), with a
    generated reverse-mode backward (`hdsc_torch.engines._symbolic.program`): rows differentiable with
@@ -89,7 +91,8 @@ def clear_cache() -> None:
 
 
 class FastEngine:
-    """Symbolically derived, generated-code evaluation of a barrier or Lyapunov tower (module docstring).
+    """Symbolically derived, generated-code evaluation of a barrier, Lyapunov or HOCBF tower (module
+    docstring).
 
     The set-up (capture, derivation, code generation) runs on the first `evaluate`, on the device and
     dtype of that call's state, and again only if the system's attributes or the root module's tensors
@@ -207,7 +210,7 @@ class FastEngine:
     def _parameters(self) -> list[torch.Tensor]:
         """The inputs `p` of the generated code, in `parameter_symbols` order (0-d tensors)."""
         steps = self.tower.steps()
-        params = [weight for weight, _ in steps]
+        params = [weight for weight, _ in steps if weight is not None]  # an HOCBF tower has none
         for _, alpha in steps:
             gains = alpha.gains()
             params += [gains[name] for name in alpha.gain_names]

@@ -3,6 +3,10 @@
 Every level applies `hdsc_torch.ito.ito_terms` to the *function* x ↦ γ_i/ψ_i(x) — no chain rule, no
 simplification — so this engine is the test oracle of faster ones. Its cost grows about tenfold per level
 (`docs/theory.md`, engines): use it for checking, not for rollouts.
+
+The deterministic HOCBF baseline (`kind="hocbf"`, `docs/theory.md` §3) is the plain Lie derivative along
+the drift, ψ_{i+1} = ∇ψ_i·f + α_i(ψ_i), and the top row a = ∇ψ_{r−1}·f + α_{r−1}(ψ_{r−1}),
+b = ∇ψ_{r−1}ᵀG: `ito_terms` with no noise columns (Σ (B, n, 0)), so no Hessian is ever formed.
 """
 
 from __future__ import annotations
@@ -14,7 +18,7 @@ from hdsc_torch.ito import ito_terms
 
 
 class ReferenceEngine:
-    """Nested-autograd evaluation of a barrier or Lyapunov tower."""
+    """Nested-autograd evaluation of a barrier, Lyapunov or HOCBF tower."""
 
     def __init__(self, tower: TowerSpec):
         self.tower = tower
@@ -27,6 +31,8 @@ class ReferenceEngine:
         f, G, Sigma = tower.system.dynamics(x)
         root = tower.root(x)
         lie, norms = [], []
+        if tower.kind == "hocbf":
+            return self._hocbf(x_in, x, f, G, Sigma[:, :, :0], root, with_lie)
         if tower.kind == "barrier":
             current = root
             levels = [current]
@@ -49,6 +55,25 @@ class ReferenceEngine:
             value = alpha(current) - L0B
             if i == len(steps) - 1:
                 return self._result(x_in, x, levels, value, -LGB, lie, norms, with_lie)
+            levels.append(value)
+            current = value
+        raise AssertionError("unreachable")
+
+    def _hocbf(self, x_in, x, f, G, no_noise, root, with_lie) -> TowerEvaluation:
+        """ψ_0 = h, ψ_{i+1} = ∇ψ_i·f + α_i(ψ_i); a = ∇ψ_{r−1}·f + α_{r−1}(ψ_{r−1}), b = ∇ψ_{r−1}ᵀG.
+
+        `no_noise` is Σ with its w columns dropped (B, n, 0): the generator is then L_f, whatever Σ(x) is.
+        """
+        current, levels, lie, norms = root, [root], [], []
+        steps = self.tower.steps()
+        for i, (_, alpha) in enumerate(steps):
+            Lf, LG, grad = ito_terms(current, x, f, G, no_noise)
+            if with_lie:
+                lie.append(LG.detach())
+                norms.append(torch.linalg.vector_norm(grad.detach(), dim=1))
+            value = Lf + alpha(current)
+            if i == len(steps) - 1:
+                return self._result(x_in, x, levels, value, LG, lie, norms, with_lie)
             levels.append(value)
             current = value
         raise AssertionError("unreachable")

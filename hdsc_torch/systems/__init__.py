@@ -2,7 +2,15 @@
 
 from hdsc_torch.systems.base import ControlAffineSDE, build_system
 from hdsc_torch.systems.chain import ChainOfIntegrators
+from hdsc_torch.systems.elastic_arm import ElasticArm
 from hdsc_torch.systems.elastic_two_link import ElasticTwoLink
 from hdsc_torch.systems.unicycle import Unicycle
 
-__all__ = ["ChainOfIntegrators", "ControlAffineSDE", "ElasticTwoLink", "Unicycle", "build_system"]
+__all__ = [
+    "ChainOfIntegrators",
+    "ControlAffineSDE",
+    "ElasticArm",
+    "ElasticTwoLink",
+    "Unicycle",
+    "build_system",
+]

@@ -13,6 +13,14 @@ samples of a batch must not interact (the system contract), one symbolic row des
 | SymInt (the batch size)        | the int 1                                                             |
 | Python float constant          | the *exact* rational it stands for (`float.as_integer_ratio`)       |
 
+Small dense linear algebra — `torch.linalg.solve`, `inv`/`inverse`, `det` (and their `_ex` forms) — is
+translated by closed forms on the last two dimensions, for 1 × 1 to 3 × 3 matrices: det A by cofactor
+expansion, A⁻¹ = adj(A)/det A (the transposed cofactor matrix), and A X = B as X = adj(A) B / det A
+(Cramer's rule), so every entry is an exact rational function of the matrix entries. Larger matrices are
+unsupported (the closed forms grow factorially and an exact elimination would need pivoting, which is
+data-dependent). The LU factors and pivots these ops also return have no translation: only a graph that
+uses them fails. A singular matrix, which torch reports as an error, gives ±inf or NaN in generated code.
+
 Anything the interpreter does not know — an op outside the table of `_HANDLERS`, a comparison or
 `where` (data-dependent), `detach` (it cuts derivatives the tower needs), a captured tensor that requires
 grad, data-dependent control flow while tracing — raises `UnsupportedError`, whose message names the
@@ -24,6 +32,7 @@ the user's functions on real states (`_check_capture` in `hdsc_torch.engines.fas
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import math
 import operator
@@ -88,10 +97,7 @@ def capture(
         return f, G, Sigma, root(x)
 
     graph = trace(whole, n, dtype, device)
-    x = state_symbols(n)
-    X = np.empty((1, n), dtype=object)
-    X[0, :] = x
-    outputs = _Interpreter(graph).run(X)
+    x, outputs = _interpret(graph, n)
     if not (isinstance(outputs, list | tuple) and len(outputs) == 4):
         raise UnsupportedError("the traced function did not return (f, G, Σ, root)")
     f, G, Sigma, r = (np.asarray(o, dtype=object) for o in outputs)
@@ -111,6 +117,27 @@ def capture(
         root=r[0],
         fingerprint=fingerprint(graph),
     )
+
+
+def translate(
+    fn: Callable[[torch.Tensor], Any],
+    n: int,
+    dtype: torch.dtype = torch.float64,
+    device: torch.device | str = "cpu",
+) -> tuple[tuple[se.Symbol, ...], Any]:
+    """Any batch-first function of x (B, n) as expressions of one sample; raises `UnsupportedError`.
+
+    Returns the state symbols x_0 … x_{n−1} and `fn`'s output(s) as object arrays of their shapes with the
+    batch size 1 (a tuple of outputs as a list). `capture` is this for the system and the root function.
+    """
+    return _interpret(trace(fn, n, dtype, torch.device(device)), n)
+
+
+def _interpret(graph: torch.fx.GraphModule, n: int) -> tuple[tuple[se.Symbol, ...], Any]:
+    x = state_symbols(n)
+    X = np.empty((1, n), dtype=object)
+    X[0, :] = x
+    return x, _Interpreter(graph).run(X)
 
 
 def trace(
@@ -290,6 +317,8 @@ def _mean(a: np.ndarray, dim: Any = None, keepdim: bool = False, dtype: Any = No
 
 def _wrap(v: Any) -> Any:
     """Results of numpy on object arrays: 0-d results come back as bare elements; make them arrays again."""
+    if v is None or isinstance(v, _Unavailable):  # an op without a result, an output left out
+        return v
     if isinstance(v, list | tuple):
         return [_wrap(e) for e in v]
     if isinstance(v, np.ndarray):
@@ -365,6 +394,107 @@ def _scaled(b: Any, alpha: Any) -> Any:
 
 def _diagonal(a: np.ndarray, offset: int = 0, dim1: int = 0, dim2: int = 1) -> np.ndarray:
     return np.array(np.diagonal(a, offset, _dim(dim1, a.ndim), _dim(dim2, a.ndim)), dtype=object)
+
+
+# -- small dense linear algebra by closed forms ------------------------------------------------------------
+
+#: the largest n for which n × n solve, inverse and determinant are translated (closed forms)
+LINALG_MAX_SIZE = 3
+
+
+class _Unavailable:
+    """An output of an op that the interpreter does not represent (the LU factors and pivots that solve and
+    det return next to their result). Harmless unless the graph uses it; then the op using it is unsupported.
+    """
+
+    def __init__(self, what: str):
+        self.what = what
+
+
+def _find_unavailable(v: Any) -> _Unavailable | None:
+    if isinstance(v, _Unavailable):
+        return v
+    if isinstance(v, list | tuple):
+        return next((u for u in map(_find_unavailable, v) if u is not None), None)
+    if isinstance(v, dict):
+        return _find_unavailable(list(v.values()))
+    return None
+
+
+def _square(A: np.ndarray, op: str) -> int:
+    """n for a stack of n × n matrices (..., n, n), n ≤ `LINALG_MAX_SIZE`; otherwise `UnsupportedError`."""
+    if A.ndim < 2 or A.shape[-1] != A.shape[-2]:
+        raise UnsupportedError(f"the op {op} needs square matrices, got shape {A.shape}")
+    n = A.shape[-1]
+    if not 1 <= n <= LINALG_MAX_SIZE:
+        raise UnsupportedError(
+            f"the op {op} on a {n}×{n} matrix has no symbolic translation: the fast engine translates "
+            f"solve, inverse and determinant by closed forms (adjugate, Cramer's rule) for 1×1 to "
+            f"{LINALG_MAX_SIZE}×{LINALG_MAX_SIZE} matrices only"
+        )
+    return n
+
+
+def _det_adj(A: np.ndarray, op: str) -> tuple[np.ndarray, np.ndarray]:
+    """det A (...) and the adjugate adj A (..., n, n) of a stack of n × n matrices (..., n, n), n ≤ 3.
+
+    adj A = Cᵀ with the cofactors C_ij; for n = 3 in cyclic form, indices mod 3,
+
+        C_ij = A_{i+1,j+1} A_{i+2,j+2} − A_{i+1,j+2} A_{i+2,j+1},      det A = Σ_j A_0j C_0j,
+
+    so that A adj A = adj A · A = det A · I exactly.
+    """
+    A = _array(A)
+    n = _square(A, op)
+
+    def e(i: int, j: int) -> Any:
+        return A[..., i % n, j % n]
+
+    adj = np.empty(A.shape, dtype=object)
+    if n == 1:
+        det = e(0, 0)
+        adj[..., 0, 0] = se.Integer(1)
+    elif n == 2:
+        det = e(0, 0) * e(1, 1) - e(0, 1) * e(1, 0)
+        adj[..., 0, 0], adj[..., 0, 1] = e(1, 1), -e(0, 1)
+        adj[..., 1, 0], adj[..., 1, 1] = -e(1, 0), e(0, 0)
+    else:
+        for i in range(3):
+            for j in range(3):
+                adj[..., j, i] = e(i + 1, j + 1) * e(i + 2, j + 2) - e(i + 1, j + 2) * e(i + 2, j + 1)
+        det = e(0, 0) * adj[..., 0, 0] + e(0, 1) * adj[..., 1, 0] + e(0, 2) * adj[..., 2, 0]
+    return _as_exprs(det), _as_exprs(adj)
+
+
+def _lu_outputs(op: str) -> tuple[_Unavailable, _Unavailable]:
+    """The (LU, pivots) outputs of solve and det: not represented."""
+    return _Unavailable(f"the LU factors of {op}"), _Unavailable(f"the pivots of {op}")
+
+
+def _info(A: np.ndarray) -> np.ndarray:
+    """The `info` output of the *_ex ops: 0 (success) per matrix; a singular one gives inf/NaN instead."""
+    return np.full(np.shape(A)[:-2], 0, dtype=object)
+
+
+def _det(A: Any, op: str) -> np.ndarray:
+    return _det_adj(A, op)[0]
+
+
+def _inv(A: Any, op: str) -> np.ndarray:
+    det, adj = _det_adj(A, op)
+    return _as_exprs(adj / det[..., None, None])
+
+
+def _solve(A: Any, B: Any, left: bool = True, op: str = "solve") -> np.ndarray:
+    """X with A X = B (left) or X A = B, for A (..., n, n) and B (..., n, k) — or a vector B (..., n) when
+    B has A's shape without its last dimension (torch's rule) — as adj(A) B / det A (Cramer's rule)."""
+    A, B = _array(A), _array(B)
+    det, adj = _det_adj(A, op)
+    vector = B.ndim == 1 or (B.ndim == A.ndim - 1 and B.shape == A.shape[:-1])
+    B_ = B[..., None] if vector else B
+    X = np.matmul(adj, B_) if left else np.matmul(B_, adj)
+    X = X / det[..., None, None]
+    return _as_exprs(X[..., 0] if vector else X)
 
 
 def _views(*names: str) -> list:
@@ -464,6 +594,35 @@ def _handlers() -> dict[Any, Callable[..., Any]]:
         [aten.addmm, aten.baddbmm],
         lambda bias, a, b, beta=1, alpha=1: _array(bias) * _array(beta) + _matmul(a, b) * _array(alpha),
     )
+
+    # small dense linear algebra (closed forms up to 3 × 3); each handler names its op in its errors
+    def reg_op(packets: list, fn: Callable[..., Any]) -> None:
+        for p in packets:
+            for overload in p.overloads():
+                op = getattr(p, overload)
+                h[op] = functools.partial(fn, op=str(op))
+
+    def solve_ex(A: Any, B: Any, left: bool = True, check_errors: bool = False, *, op: str) -> tuple:
+        return (_solve(A, B, left, op=op), *_lu_outputs(op), _info(A))  # (result, LU, pivots, info)
+
+    def solve_ex_public(A: Any, B: Any, *, left: bool = True, check_errors: bool = False, op: str) -> tuple:
+        return _solve(A, B, left, op=op), _info(A)  # (result, info)
+
+    def inv_ex(A: Any, check_errors: bool = False, *, op: str) -> tuple:
+        return _inv(A, op), _info(A)  # (inverse, info)
+
+    def det_lu(A: Any, *, op: str) -> tuple:
+        return (_det(A, op), *_lu_outputs(op))  # (det, LU, pivots)
+
+    reg_op([aten._linalg_solve_ex], solve_ex)
+    reg_op([aten.linalg_solve_ex], solve_ex_public)
+    reg_op([aten.linalg_solve], lambda A, B, left=True, *, op: _solve(A, B, left, op=op))
+    reg_op([aten.linalg_inv_ex], inv_ex)
+    reg_op([aten.linalg_inv, aten.inverse], lambda A, *, op: _inv(A, op))
+    reg_op([aten._linalg_det], det_lu)
+    reg_op([aten.linalg_det, aten.det], lambda A, *, op: _det(A, op))
+    # raises for a singular matrix at run time; symbolically there is nothing to check (module docstring)
+    reg([aten._linalg_check_errors], lambda info, api_name, is_matrix: None)
     return h
 
 
@@ -502,7 +661,11 @@ class _Interpreter:
             elif node.op == "get_attr":
                 env[node] = _constant(getattr(self.gm, node.target))
             elif node.op == "output":
-                return load(node.args[0])
+                out = load(node.args[0])
+                missing = _find_unavailable(out)
+                if missing is not None:
+                    raise UnsupportedError(f"the function returns {missing.what}, which has no translation")
+                return out
             elif node.op == "call_function":
                 env[node] = self._call(node, load(node.args), load(node.kwargs))
             else:
@@ -517,6 +680,9 @@ class _Interpreter:
             return int(args[0].shape[_dim(args[1], args[0].ndim)])
         if target is aten.sym_numel.default:
             return int(np.prod(args[0].shape))
+        missing = _find_unavailable((args, kwargs))
+        if missing is not None:
+            raise UnsupportedError(f"{target} uses {missing.what}, which has no symbolic translation")
         val = node.meta.get("val")
         if isinstance(val, torch.Tensor) and not (val.dtype.is_floating_point or _index_like(target)):
             raise UnsupportedError(

@@ -18,7 +18,10 @@ so a barrier level is
 
 and the top row is a = (the same with i = r − 1), b = γ_{r−1} L_Gψ_{r−1}/ψ_{r−1}². A Lyapunov tower starts
 from χ_1 = d − 𝓛_0V_0 − cV_0 (for r_l = 1 this is the row: a = χ_1, b = −L_GV_0) and continues with the same
-step on υ_i, β_i.
+step on υ_i, β_i. The deterministic HOCBF baseline (`kind="hocbf"`, `docs/theory.md` §3) is the same
+generator with Σ = 0 and the plain derivative in place of the reciprocal: no Hessian, no q, no weights,
+
+    ψ_{i+1} = L_fψ_i + α_i(ψ_i),      a = L_fψ_{r−1} + α_{r−1}(ψ_{r−1}),   b = L_Gψ_{r−1}.
 
 Each level is derived from the previous level's *expression*: symengine keeps expressions as shared DAGs and
 differentiates them with a per-call memo, so the cost per level stays polynomial (the emitted code still grows
@@ -53,8 +56,8 @@ class TowerDerivation:
     """The tower as expressions of the state symbols and the parameter symbols.
 
     Attributes:
-        params: the parameter symbols in input order: the weights w_0 … w_{S−1}, then the gains of step 0,
-            step 1, … (each in `gain_names` order), then d for a Lyapunov tower.
+        params: the parameter symbols in input order: the weights w_0 … w_{S−1} (none for an HOCBF tower),
+            then the gains of step 0, step 1, … (each in `gain_names` order), then d for a Lyapunov tower.
         levels: L expressions (ψ_0 … ψ_{r−1} or χ_1 … χ_{r−1}).
         a: the top row's u-free part.
         b: m expressions, the top row's u-coefficients.
@@ -71,8 +74,9 @@ class TowerDerivation:
 
 
 def parameter_symbols(families: Sequence[StepFamily], kind: str) -> tuple[list[se.Symbol], list[dict], list]:
-    """(weights w_i, per-step gain dicts {name: symbol}, the flat ordered parameter list)."""
-    weights = [se.Symbol(f"w{i}") for i in range(len(families))]
+    """(weights w_i, per-step gain dicts {name: symbol}, the flat ordered parameter list); an `"hocbf"`
+    tower has no weights."""
+    weights = [] if kind == "hocbf" else [se.Symbol(f"w{i}") for i in range(len(families))]
     gains = [{name: se.Symbol(f"k{i}_{name}") for name in fam.gain_names} for i, fam in enumerate(families)]
     params = list(weights) + [
         g[name] for g, fam in zip(gains, families, strict=True) for name in fam.gain_names
@@ -83,15 +87,16 @@ def parameter_symbols(families: Sequence[StepFamily], kind: str) -> tuple[list[s
 
 
 class _Generator:
-    """The pieces of 𝓛_u φ for expressions φ of the state symbols."""
+    """The pieces of 𝓛_u φ for expressions φ of the state symbols; with `noise=False` those of the
+    deterministic system (Σ = 0: 𝓛_0 = L_f, q = 0, and no Hessian is formed)."""
 
-    def __init__(self, model: CapturedModel):
+    def __init__(self, model: CapturedModel, noise: bool = True):
         self.x = model.x
         self.f = [(k, fk) for k, fk in enumerate(model.f) if fk != 0]
         self.G = model.G
         m = len(model.G[0]) if model.G else 0
         self.m = m
-        w = len(model.Sigma[0]) if model.Sigma else 0
+        w = len(model.Sigma[0]) if model.Sigma and noise else 0
         self.columns = [
             [(k, model.Sigma[k][j]) for k in range(len(self.x)) if model.Sigma[k][j] != 0] for j in range(w)
         ]
@@ -135,8 +140,9 @@ def derive(
     families: Sequence[StepFamily],
     decay: float,
 ) -> TowerDerivation:
-    """Levels, top row and the relative-degree terms of a barrier or Lyapunov tower (module docstring)."""
-    gen = _Generator(model)
+    """Levels, top row and the relative-degree terms of a barrier, Lyapunov or HOCBF tower (module
+    docstring)."""
+    gen = _Generator(model, noise=kind != "hocbf")
     weights, gains, params = parameter_symbols(families, kind)
     lie: list[tuple[se.Basic, ...]] = []
     norms: list[se.Basic] = []
@@ -145,6 +151,18 @@ def derive(
         lie.append(tuple(LG))
         norms.append(se.sqrt(_sum([g**2 for g in grad])))
 
+    if kind == "hocbf":  # ψ_{i+1} = L_fψ_i + α_i(ψ_i): the generator of the noiseless system
+        if len(families) == 0:
+            raise UnsupportedError("an HOCBF tower without class-K functions")
+        current, levels = model.root, [model.root]
+        for i, fam in enumerate(families):
+            grad, Lf, LG, _ = gen.parts(current)
+            record(grad, LG)
+            value = Lf + class_k_formula(fam, current, gains[i])
+            if i == len(families) - 1:
+                return _result(params, levels, value, LG, lie, norms)
+            levels.append(value)
+            current = value
     if kind == "barrier":
         current, levels = model.root, [model.root]
     elif kind == "lyapunov":

@@ -1,0 +1,275 @@
+"""Compare controllers on one experiment: N held-out rollouts each, one metrics table, the paper's figures.
+
+    python -m hdsc_torch.compare --suite configs/compare/car_three_obstacles.yaml
+    hdsc-compare --suite configs/compare/elastic_pendulum.yaml --trajectories 100 --output runs/compare/p
+
+A *suite* (YAML) names a base experiment config and the controllers to compare on it:
+
+    experiment: ../car_three_obstacles.yaml      # relative to the suite file
+    trajectories: 1000                           # N per controller (overridden by --trajectories)
+    controllers:
+      - name: clf                                # file-safe name
+        label: CLF only                          # table and legend label
+        set: {model.layer.barriers: []}          # dotted overrides of the base config (YAML values)
+      - name: learned
+        label: HD-SCBF/SCLF, learned gains
+        layer: ../../runs/car_three_obstacles/checkpoints/safety_layer.pt   # a saved SafetyLayer
+      - name: policy
+        label: learned policy + learned layer
+        checkpoint: ../../runs/car_policy/checkpoints/last.ckpt            # a SafetyLearner checkpoint
+
+Every controller runs the same held-out episodes (the same initial state and Brownian paths: common
+random numbers, never seen in training) and is measured against the *base* config's safe sets, so that a
+controller without barrier rows (CLF only) is judged by the same obstacles. Per controller the table gives
+the violation rate with its 95 % Clopper–Pearson interval and the Brownian-bridge-corrected estimate, the
+goal-reached rate and time to goal, the final distance (mean, σ), min over time of h, the infeasible,
+recovery and off-Lyapunov-domain step rates, the mean control effort ∫‖u‖²dt and the wall time.
+
+Outputs (`--output`, default `runs/compare/<suite stem>`), each written atomically: `metrics.csv`,
+`metrics.md`, `metrics.json`, `bands.png` (mean ± σ of each goal coordinate over time, per controller) and
+`samples.png` (7 sample paths per controller: x–y with the obstacles for a planar goal, else the first goal
+coordinate over time with its barrier bounds), and TensorBoard events with the same figures and scalars.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import csv
+import io
+import json
+import re
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+import yaml
+
+from hdsc_torch._config import check_keys
+from hdsc_torch._io import write_atomic, write_text_atomic
+from hdsc_torch.experiment import Experiment, check_count, load_config, set_dotted
+from hdsc_torch.layer import load_safety_layer
+from hdsc_torch.sim import Rollout
+
+__all__ = ["Controller", "Suite", "compare", "main", "markdown_table"]
+
+_NAME = re.compile(r"^[A-Za-z0-9_.-]+$")
+
+
+@dataclass
+class Controller:
+    """One entry of a suite: a base-config variant (`set`), a saved layer, or a learner checkpoint."""
+
+    name: str
+    label: str
+    overrides: dict[str, Any]
+    layer: Path | None = None
+    checkpoint: Path | None = None
+
+
+@dataclass
+class Suite:
+    """A base experiment config and the controllers compared on it (module docstring)."""
+
+    path: Path
+    config: dict[str, Any]
+    trajectories: int
+    controllers: list[Controller]
+
+    @classmethod
+    def load(cls, path: str | Path) -> Suite:
+        path = Path(path)
+        with open(path) as fh:
+            spec = yaml.safe_load(fh)
+        if not isinstance(spec, dict):
+            raise ValueError(f"suite {path} must be a mapping, got {type(spec).__name__}")
+        check_keys("suite", spec, {"experiment", "trajectories", "controllers"}, required=("experiment",))
+        config = load_config(path.parent / spec["experiment"])
+        n = check_count("suite.trajectories", spec.get("trajectories", 1000))
+        entries = spec.get("controllers")
+        if not isinstance(entries, list) or not entries:
+            raise ValueError(f"suite.controllers must be a non-empty list, got {entries!r}")
+        controllers, seen = [], set()
+        for i, entry in enumerate(entries):
+            key = f"suite.controllers[{i}]"
+            if not isinstance(entry, dict):
+                raise ValueError(f"{key} must be a mapping, got {type(entry).__name__}")
+            check_keys(key, entry, {"name", "label", "set", "layer", "checkpoint"}, required=("name",))
+            name = entry["name"]
+            if not (isinstance(name, str) and _NAME.match(name)) or name in seen:
+                raise ValueError(f"{key}.name must be a new name of letters, digits, _ . -, got {name!r}")
+            seen.add(name)
+            if entry.get("layer") and entry.get("checkpoint"):
+                raise ValueError(f"{key} must give at most one of layer and checkpoint, got both")
+            overrides = entry.get("set") or {}
+            if not isinstance(overrides, dict):
+                raise ValueError(f"{key}.set must be a mapping of dotted keys, got {overrides!r}")
+            resolve = lambda p: None if p is None else (path.parent / p).resolve()  # noqa: E731
+            controllers.append(
+                Controller(
+                    name,
+                    str(entry.get("label", name)),
+                    overrides,
+                    resolve(entry.get("layer")),
+                    resolve(entry.get("checkpoint")),
+                )
+            )
+        return cls(path, config, n, controllers)
+
+
+def build_experiment(suite: Suite, controller: Controller) -> Experiment:
+    """The controller's closed loop: the base config with its overrides, its layer or its checkpoint."""
+    if controller.checkpoint is not None:
+        from hdsc_torch.training import SafetyLearner
+
+        if not controller.checkpoint.is_file():
+            raise FileNotFoundError(f"{controller.name}: checkpoint {controller.checkpoint} does not exist")
+        learner = SafetyLearner.load_from_checkpoint(controller.checkpoint, map_location="cpu")
+        experiment = learner.experiment
+        base = Experiment.from_config(suite.config)
+        if (experiment.T, experiment.dt) != (base.T, base.dt) or not torch.equal(experiment.x0, base.x0):
+            raise ValueError(
+                f"{controller.name}: the checkpoint's T, dt and x0 must be the suite's "
+                f"({base.T}, {base.dt}, {base.x0.tolist()}), got ({experiment.T}, {experiment.dt}, "
+                f"{experiment.x0.tolist()})"
+            )
+        experiment.seed = base.seed
+        return experiment.eval()
+    config = copy.deepcopy(suite.config)
+    for key, value in controller.overrides.items():
+        set_dotted(config, key, value)
+    layer = None
+    if controller.layer is not None:
+        if not controller.layer.is_file():
+            raise FileNotFoundError(f"{controller.name}: layer file {controller.layer} does not exist")
+        layer = load_safety_layer(controller.layer)
+    return Experiment.from_config(config, layer)
+
+
+def compare(
+    suite: Suite, trajectories: int | None = None, *, progress: bool | None = None
+) -> tuple[dict[str, Rollout], dict[str, dict[str, Any]], Experiment]:
+    """Roll every controller out on the same held-out episodes; returns the rollouts and metrics by
+    controller name, and the base experiment (whose safe sets measured them)."""
+    from tqdm.auto import tqdm
+
+    n = check_count("trajectories", trajectories or suite.trajectories)
+    base = Experiment.from_config(suite.config)
+    monitor = [t.function for t in base.layer.barriers]
+    rolls, metrics = {}, {}
+    bar = tqdm(suite.controllers, desc="controllers", unit="controller", disable=progress is False)
+    for controller in bar:
+        bar.set_postfix_str(controller.label)
+        experiment = build_experiment(suite, controller)
+        with torch.no_grad():
+            roll, m = experiment.held_out(n, progress=progress, monitor=monitor)
+        rolls[controller.name] = roll
+        metrics[controller.name] = {"label": controller.label, **m}
+    return rolls, metrics, base
+
+
+_COLUMNS = [
+    ("controller", lambda m: m["label"]),
+    ("violations", lambda m: f"{m['violations']['count']}/{m['trajectories']}"),
+    ("violation rate (95 % CI)", lambda m: _ci(m["violations"])),
+    ("bridge-corrected rate", lambda m: f"{m['bridge_corrected_violation_rate']:.2e}"),
+    ("goal reached (95 % CI)", lambda m: f"{m['goal_reached']['count']}/{m['trajectories']} "
+     f"({_ci(m['goal_reached'])})"),
+    ("time to goal (s)", lambda m: _num(m["time_to_goal"]["mean"], ".2f")),
+    ("final distance", lambda m: f"{m['final_distance']['mean']:.3f} ± {m['final_distance']['std']:.3f}"),
+    ("min h (worst)", lambda m: ", ".join(f"{v:.3g}" for v in m.get("min_h", {}).get("worst", [])) or "—"),
+    ("infeasible steps", lambda m: _step(m, "infeasible")),
+    ("recovery steps", lambda m: _step(m, "recovery")),
+    ("off-Lyapunov-domain steps", lambda m: _step(m, "off_lyapunov_domain")),
+    ("effort ∫‖u‖²dt", lambda m: f"{m['control_effort']['mean']:.3g}"),
+    ("wall (s)", lambda m: f"{m['wall_seconds']:.1f}"),
+]  # fmt: skip
+
+
+def _ci(r: dict[str, Any]) -> str:
+    lo, hi = r["ci95"]
+    return f"{100 * r['rate']:.2f} % ({100 * lo:.2f}–{100 * hi:.2f} %)"
+
+
+def _num(value: float | None, spec: str) -> str:
+    return "—" if value is None else format(value, spec)
+
+
+def _step(m: dict[str, Any], key: str) -> str:
+    rates = m.get("step_rates")
+    if not rates:
+        return "—"
+    n = rates["periods_running"]
+    return f"{round(rates[key] * n)}/{n}"
+
+
+def table_rows(metrics: dict[str, dict[str, Any]]) -> list[list[str]]:
+    """The header and one row per controller, as strings."""
+    return [[c for c, _ in _COLUMNS]] + [[fn(m) for _, fn in _COLUMNS] for m in metrics.values()]
+
+
+def markdown_table(metrics: dict[str, dict[str, Any]]) -> str:
+    """The metrics table in Markdown."""
+    head, *rows = table_rows(metrics)
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    lines += ["| " + " | ".join(r) + " |" for r in rows]
+    return "\n".join(lines) + "\n"
+
+
+def write_results(
+    output: str | Path,
+    suite: Suite,
+    rolls: dict[str, Rollout],
+    metrics: dict[str, dict[str, Any]],
+    base: Experiment,
+) -> None:
+    """metrics.csv / .md / .json, bands.png, samples.png and TensorBoard events under `output`."""
+    from torch.utils.tensorboard import SummaryWriter
+
+    from hdsc_torch.experiment import _scalars
+    from hdsc_torch.figures import band_figure, samples_figure
+
+    out = Path(output)
+    out.mkdir(parents=True, exist_ok=True)
+    buffer = io.StringIO()
+    csv.writer(buffer).writerows(table_rows(metrics))
+    write_text_atomic(out / "metrics.csv", buffer.getvalue())
+    write_text_atomic(out / "metrics.md", markdown_table(metrics))
+    record = {"suite": str(suite.path), "controllers": metrics}
+    write_text_atomic(out / "metrics.json", json.dumps(record, indent=2) + "\n")
+    labels = {name: metrics[name]["label"] for name in rolls}
+    figures = {
+        "bands": band_figure(rolls, labels, base.goal, base.layer.system),
+        "samples": samples_figure(rolls, labels, base.goal, base.layer),
+    }
+    for name, fig in figures.items():
+        write_atomic(out / f"{name}.png", lambda fh, fig=fig: fig.savefig(fh, format="png", dpi=110))
+    with SummaryWriter(log_dir=str(out / "tensorboard")) as writer:
+        for name, m in metrics.items():
+            for key, value in _scalars(m):
+                writer.add_scalar(f"{name}/{key}", value, 0)
+        for name, fig in figures.items():
+            writer.add_figure(f"compare/{name}", fig, 0)
+
+
+def main(argv: list[str] | None = None) -> dict[str, dict[str, Any]]:
+    parser = argparse.ArgumentParser(
+        prog="hdsc-compare", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--suite", type=Path, required=True, help="the suite YAML (module docstring)")
+    parser.add_argument("--trajectories", type=int, help="held-out episodes per controller")
+    parser.add_argument("--output", type=Path, help="output directory (default runs/compare/<suite stem>)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+    args = parser.parse_args(argv)
+    suite = Suite.load(args.suite)
+    rolls, metrics, base = compare(suite, args.trajectories, progress=False if args.no_progress else None)
+    output = args.output or Path("runs") / "compare" / args.suite.stem
+    write_results(output, suite, rolls, metrics, base)
+    print(markdown_table(metrics))
+    print(f"results written to {output}/")
+    return metrics
+
+
+if __name__ == "__main__":
+    main()
