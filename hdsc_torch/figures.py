@@ -86,11 +86,13 @@ def samples_figure(rolls: dict, labels: dict[str, str], goal: Goal, layer: Safet
 
 
 def _sample_panel(ax, x: torch.Tensor, t: torch.Tensor, goal: Goal, layer: SafetyLayer) -> None:
-    """Sample paths x (S + 1, b, n): in the plane of a 2-D goal with the ball-shaped barriers drawn (filled
-    where the outside is safe), else the first goal coordinate over time with the bounds of 1-D balls."""
+    """Sample paths x (S + 1, b, n): over time, the goal coordinate that a 1-D ball-shaped barrier bounds
+    (its bounds drawn: the pendulum's θ₁ with ±π); else, for a 2-D goal, in its plane with the ball-shaped
+    barriers drawn (filled where the outside is safe); else the first goal coordinate over time."""
     dims, names = list(goal.dims), layer.system.state_names
     balls = [tw.function for tw in layer.barriers if isinstance(tw.function, Ball)]
-    if len(dims) == 2:
+    bounded = [fn.dims[0] for fn in balls if len(fn.dims) == 1 and fn.dims[0] in dims]
+    if len(dims) == 2 and not bounded:
         i, j = dims
         for fn in balls:
             if list(fn.dims) == dims:
@@ -106,13 +108,13 @@ def _sample_panel(ax, x: torch.Tensor, t: torch.Tensor, goal: Goal, layer: Safet
         ax.set_ylabel(names[j])
         ax.set_aspect("equal", adjustable="datalim")
         return
-    d = dims[0]
+    d = bounded[0] if bounded else dims[0]
     for b in range(x.shape[1]):
         ax.plot(t, x[:, b, d], lw=0.9)
     for fn in balls:
         if list(fn.dims) == [d]:
             for edge in (fn.center[0] - fn.radius, fn.center[0] + fn.radius):
                 ax.axhline(edge, color="tab:red", ls=":", lw=1.0)
-    ax.axhline(goal.target[0], color="k", ls="--", lw=0.8)
+    ax.axhline(goal.target[dims.index(d)], color="k", ls="--", lw=0.8)
     ax.set_xlabel("t (s)")
     ax.set_ylabel(names[d])

@@ -6,7 +6,7 @@
 
 It trains what the car suite needs when its files are missing (`python train.py fit` for the learned
 gains, mode a; `python train.py fit --config configs/car_three_obstacles_policy.yaml` for mode b), runs
-`hdsc_torch.compare` on configs/compare/car_three_obstacles.yaml and configs/compare/elastic_pendulum.yaml,
+`hdsc_torch.compare` on configs/compare/car_three_obstacles.yaml, elastic_pendulum.yaml and elastic_arm.yaml,
 writes tables, figures and its section (`section.md`: the machine, N, the seeds, every constant, the table,
 the figures) to docs/results/<suite>/, and rewrites the part of docs/results.md between the `generated`
 markers from the sections present. The discussion outside the markers is written by hand from those
@@ -32,7 +32,7 @@ sys.path.insert(0, str(ROOT))
 from hdsc_torch._io import write_text_atomic  # noqa: E402
 from hdsc_torch.compare import Suite, compare, markdown_table, write_results  # noqa: E402
 
-SUITES = ["car_three_obstacles", "elastic_pendulum"]
+SUITES = ["car_three_obstacles", "elastic_pendulum", "elastic_arm"]
 NEEDS = {
     ROOT / "runs/car_three_obstacles/checkpoints/safety_layer.pt": ["fit"],
     ROOT / "runs/car_three_obstacles_policy/checkpoints/last.ckpt": [

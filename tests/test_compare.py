@@ -87,3 +87,17 @@ def test_a_missing_layer_file_is_named(tmp_path):
     path = tiny_suite(tmp_path, controllers=[{"name": "learned", "layer": "missing.pt"}])
     with pytest.raises(FileNotFoundError, match="missing.pt"):
         compare(Suite.load(path), progress=False)
+
+
+@pytest.mark.parametrize("path", sorted((ROOT / "configs" / "compare").glob("*.yaml")), ids=lambda p: p.stem)
+def test_every_shipped_suite_builds_its_controllers_inside_their_domains(path):
+    """Each shipped suite loads, and each controller that needs no trained file builds its closed loop
+    (the experiment checks x0 against every tower's domain, e.g. the arm's HOCBF gains)."""
+    from hdsc_torch.compare import build_experiment
+
+    suite = Suite.load(path)
+    assert suite.trajectories >= 1000
+    for controller in suite.controllers:
+        if controller.layer is None and controller.checkpoint is None:
+            experiment = build_experiment(suite, controller)
+            assert bool(experiment.solve(experiment.x0[None]).in_domain.all())
