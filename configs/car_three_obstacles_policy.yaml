@@ -1,10 +1,13 @@
 # Mode (b) on the paper's three-obstacle car: a policy network π_θ(x) (tanh MLP 64-64, scaled into the
 # box) gives u_ref and is trained jointly with every gain of the layer, from the same deliberately poor
 # d = 0 as configs/car_three_obstacles.yaml (mode a, u_ref = 0). The layer filters the policy: a hard row
-# is never relaxed for it. `python train.py fit --config configs/car_three_obstacles_policy.yaml`.
+# is never relaxed for it. `python train.py fit --config configs/car_three_obstacles_policy.yaml`
+# (about 6 minutes on 2 CPU cores). 40 steps at the gentler rates lr 0.05 and policy_lr 0.001: with 0.1 and
+# 0.003 for 30 steps the joint training reached the goal in every training batch from step 6 to 17 and then
+# collapsed into a detour (97/1000 held-out goals at step 30; docs/results.md).
 seed_everything: 0
 trainer:
-  max_steps: 30
+  max_steps: 40
   val_check_interval: 10
   check_val_every_n_epoch: null
   num_sanity_val_steps: 0
@@ -44,9 +47,9 @@ model:
   x0_spread: [0.05, 0.05, 0.05, 0.05]
   T: 8.0
   dt: 0.01
-  lr: 0.1
+  lr: 0.05
   policy: {hidden: [64, 64]}
-  policy_lr: 0.003
+  policy_lr: 0.001
   state_grad_clip: 0.1  # per-trajectory clip of the gradient into each state (hdsc_torch.sim.rollout)
   checkpoint_every: null  # the whole 8 s graph: about 1 GB at batch 32, and 3× faster than checkpointing
 data:

@@ -9,8 +9,9 @@
 A config has the LightningCLI sections `seed_everything`, `trainer`, `model` (the `SafetyLearner` arguments:
 the layer, the task, x0, T, dt, the loss weights, …) and `data` (`EpisodeData`: episodes per step, held-out
 episodes). Checkpoints go to `<trainer.default_root_dir>/checkpoints` (monitoring `val/objective`, with
-`last.ckpt`), written atomically; `fit` ends by writing the learned layer `safety_layer.pt` there and printing
-the held-out metrics before and after; `test` writes `test_metrics.json` and prints the summary. TensorBoard
+`last.ckpt`), written atomically; `fit` ends by writing the learned layer `safety_layer.pt` there, from the
+best validation checkpoint (`--export.weights last`: from the last step), and printing the held-out metrics
+before and after; `test` writes `test_metrics.json` and prints the summary. TensorBoard
 events go to `<trainer.default_root_dir>/lightning_logs`.
 """
 

@@ -36,12 +36,13 @@ import math
 import os
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import pytorch_lightning as pl
 import torch
 from pytorch_lightning.plugins.io import TorchCheckpointIO
 
+from hdsc_torch._config import check_option
 from hdsc_torch._io import write_atomic, write_text_atomic
 from hdsc_torch.evaluation import closed_loop_metrics
 from hdsc_torch.experiment import (
@@ -409,9 +410,25 @@ class LastCheckpoint(pl.Callback):
         self._save(trainer)
 
 
+#: which weights `LayerExport` writes at the end of fit
+ExportWeights = Literal["best", "last"]
+
+
 class LayerExport(pl.Callback):
     """Before fit: the held-out metrics of the initial layer. After fit: write the learned layer with
-    `SafetyLayer.save` next to the checkpoints, its held-out metrics, and print the path and both."""
+    `SafetyLayer.save` next to the checkpoints, its held-out metrics, and print the path and both.
+
+    Args:
+        weights: `"best"` (default): the learner first takes the weights of the checkpoint with the best
+            monitored value (`ModelCheckpoint.best_model_path`, `val/objective`), as `--ckpt_path best`
+            would; the layer (and, in mode b, the policy) that `fit` reports is the validated one, not
+            whatever the last Adam step left. Without a best checkpoint (no validation ran, or
+            `save_top_k: 0`) it keeps the last weights. `"last"`: always the weights of the last step.
+    """
+
+    def __init__(self, weights: ExportWeights = "best"):
+        check_option("export.weights", weights, ExportWeights)
+        self.weights = weights
 
     def on_fit_start(self, trainer: pl.Trainer, pl_module: SafetyLearner) -> None:
         self.before = self._held_out(trainer, pl_module) if trainer.is_global_zero else None
@@ -419,17 +436,39 @@ class LayerExport(pl.Callback):
     def on_fit_end(self, trainer: pl.Trainer, pl_module: SafetyLearner) -> None:
         if not trainer.is_global_zero:
             return
-        directory = Path(
-            trainer.checkpoint_callback.dirpath if trainer.checkpoint_callback else trainer.log_dir
-        )
+        callback = trainer.checkpoint_callback
+        directory = Path(callback.dirpath if callback else trainer.log_dir)
+        source = {"checkpoint": None, "step": int(trainer.global_step), "val_objective": None}
+        best = getattr(callback, "best_model_path", "") if callback is not None else ""
+        if self.weights == "best" and best and Path(best).is_file():
+            state = torch.load(best, map_location=pl_module.device, weights_only=False)
+            pl_module.load_state_dict(state["state_dict"])
+            score = callback.best_model_score
+            source = {
+                "checkpoint": str(best),
+                "step": int(state["global_step"]),
+                "val_objective": None if score is None else float(score),
+            }
         path = directory / "safety_layer.pt"
         pl_module.layer.save(path)
         after = self._held_out(trainer, pl_module)
-        report = {"layer": str(path), "before": self.before, "after": after, "gains": pl_module.gains()}
+        report = {
+            "layer": str(path),
+            "weights": source,
+            "before": self.before,
+            "after": after,
+            "gains": pl_module.gains(),
+        }
         import json
 
         write_text_atomic(directory / "fit_metrics.json", json.dumps(report, indent=2) + "\n")
-        print(f"\nlearned safety layer written to {path}")
+        origin = (
+            f"the best validation checkpoint {Path(source['checkpoint']).name} (step {source['step']}, "
+            f"val/objective {source['val_objective']:.4g})"
+            if source["checkpoint"]
+            else f"the last step ({source['step']})"
+        )
+        print(f"\nlearned safety layer written to {path}, from {origin}")
         print(_before_after(self.before, after))
 
     @staticmethod

@@ -4,8 +4,9 @@
     python scripts/results.py --suites car_three_obstacles     # one suite (the other's section is kept)
     python scripts/results.py --suites elastic_pendulum --trajectories 100
 
-It trains what the car suite needs when its files are missing (`python train.py fit` for the learned
-gains, mode a; `python train.py fit --config configs/car_three_obstacles_policy.yaml` for mode b), runs
+It trains what a suite needs when its files are missing (`NEEDS`: `python train.py fit` for the car's
+learned gains, mode a; `--config configs/car_three_obstacles_policy.yaml` for mode b;
+`--config configs/elastic_pendulum_learn.yaml` for the pendulum's learned gains), runs
 `hdsc_torch.compare` on configs/compare/car_three_obstacles.yaml, elastic_pendulum.yaml and elastic_arm.yaml,
 writes tables, figures and its section (`section.md`: the machine, N, the seeds, every constant, the table,
 the figures) to docs/results/<suite>/, and rewrites the part of docs/results.md between the `generated`
@@ -33,13 +34,23 @@ from hdsc_torch._io import write_text_atomic  # noqa: E402
 from hdsc_torch.compare import Suite, compare, markdown_table, write_results  # noqa: E402
 
 SUITES = ["car_three_obstacles", "elastic_pendulum", "elastic_arm"]
+#: per suite, the trained files it reads and the `train.py` command that makes each
 NEEDS = {
-    ROOT / "runs/car_three_obstacles/checkpoints/safety_layer.pt": ["fit"],
-    ROOT / "runs/car_three_obstacles_policy/checkpoints/last.ckpt": [
-        "fit",
-        "--config",
-        "configs/car_three_obstacles_policy.yaml",
-    ],
+    "car_three_obstacles": {
+        ROOT / "runs/car_three_obstacles/checkpoints/safety_layer.pt": ["fit"],
+        ROOT / "runs/car_three_obstacles_policy/checkpoints/last.ckpt": [
+            "fit",
+            "--config",
+            "configs/car_three_obstacles_policy.yaml",
+        ],
+    },
+    "elastic_pendulum": {
+        ROOT / "runs/elastic_pendulum_learn/checkpoints/safety_layer.pt": [
+            "fit",
+            "--config",
+            "configs/elastic_pendulum_learn.yaml",
+        ],
+    },
 }
 BEGIN, END = "<!-- generated: begin -->", "<!-- generated: end -->"
 
@@ -99,8 +110,8 @@ def main() -> None:
     parser.add_argument("--trajectories", type=int, default=1000, help="held-out episodes per controller")
     parser.add_argument("--suites", nargs="+", choices=SUITES, default=SUITES, help="the suites to run")
     args = parser.parse_args()
-    if "car_three_obstacles" in args.suites:
-        for path, command in NEEDS.items():
+    for name in args.suites:
+        for path, command in NEEDS.get(name, {}).items():
             if not path.is_file():
                 print(f"{path.relative_to(ROOT)} is missing: python train.py {' '.join(command)}", flush=True)
                 subprocess.run([sys.executable, "train.py", *command], cwd=ROOT, check=True)

@@ -17,6 +17,7 @@ import torch
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 import train
+from hdsc_torch import load_safety_layer
 from hdsc_torch.experiment import TEST_EPISODES, load_config
 from hdsc_torch.training import SafetyLearner
 
@@ -162,6 +163,43 @@ def test_last_checkpoint_is_the_latest_step_even_when_the_objective_did_not_impr
     ckpt = tmp_path / "checkpoints"
     assert [p.name for p in ckpt.glob("*.ckpt")] == ["last.ckpt"]
     assert torch.load(ckpt / "last.ckpt", weights_only=False)["global_step"] == 3  # smoke: max_steps 3
+
+
+@pytest.mark.parametrize("weights", ["best", "last"])
+def test_fit_exports_the_best_validated_weights_or_the_last(tmp_path, weights):
+    """`export.weights: best` (the default) writes the layer of the checkpoint with the lowest
+    val/objective, and reports that checkpoint; `last` writes the last step's."""
+    args = ["fit", "--config", str(SMOKE), "--trainer.default_root_dir", str(tmp_path)]
+    train.main(
+        [
+            *args,
+            "--trainer.max_steps", "4",
+            "--trainer.val_check_interval", "1",
+            "--checkpoint.save_top_k", "-1",
+            "--export.weights", weights,
+        ]
+    )  # fmt: skip
+    events = sorted((tmp_path / "lightning_logs").glob("version_*/events.out.tfevents.*"))
+    acc = EventAccumulator(str(events[0]), size_guidance={"scalars": 0})
+    acc.Reload()
+    objectives = {e.step + 1: e.value for e in acc.Scalars("val/objective")}  # logged at step − 1
+    assert sorted(objectives) == [1, 2, 3, 4]
+    ckpt = tmp_path / "checkpoints"
+    report = json.loads((ckpt / "fit_metrics.json").read_text())
+    if weights == "best":
+        step = min(objectives, key=objectives.get)
+        assert report["weights"]["checkpoint"] == str(ckpt / f"step{step}.ckpt")
+        assert report["weights"]["val_objective"] == pytest.approx(objectives[step], rel=1e-6)
+        source = ckpt / f"step{step}.ckpt"
+    else:
+        step, source = 4, ckpt / "last.ckpt"
+        assert report["weights"]["checkpoint"] is None
+    assert report["weights"]["step"] == step
+    state = torch.load(source, weights_only=False)
+    assert state["global_step"] == step
+    layer = load_safety_layer(ckpt / "safety_layer.pt")
+    for name, value in layer.state_dict().items():
+        assert torch.equal(value, state["state_dict"][f"layer.{name}"]), name
 
 
 def test_test_subcommand_evaluates_held_out_episodes_from_the_last_checkpoint(smoke_run, capsys):
