@@ -462,9 +462,10 @@ class LayerExport(pl.Callback):
         import json
 
         write_text_atomic(directory / "fit_metrics.json", json.dumps(report, indent=2) + "\n")
+        shown = "?" if source["val_objective"] is None else f"{source['val_objective']:.4g}"
         origin = (
             f"the best validation checkpoint {Path(source['checkpoint']).name} (step {source['step']}, "
-            f"val/objective {source['val_objective']:.4g})"
+            f"val/objective {shown})"
             if source["checkpoint"]
             else f"the last step ({source['step']})"
         )
