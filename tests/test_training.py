@@ -167,8 +167,10 @@ def test_last_checkpoint_is_the_latest_step_even_when_the_objective_did_not_impr
 
 @pytest.mark.parametrize("weights", ["best", "last"])
 def test_fit_exports_the_best_validated_weights_or_the_last(tmp_path, weights):
-    """`export.weights: best` (the default) writes the layer of the checkpoint with the lowest
-    val/objective, and reports that checkpoint; `last` writes the last step's."""
+    """`export.weights: best` (the default) writes the layer of the checkpoint with the best monitored
+    val/objective, and reports that checkpoint; `last` writes the last step's. On the smoke run the
+    objective falls with every step, so the monitor is inverted (`mode: max`) to make the best checkpoint
+    an earlier one than the last: otherwise both settings would export the same weights."""
     args = ["fit", "--config", str(SMOKE), "--trainer.default_root_dir", str(tmp_path)]
     train.main(
         [
@@ -176,6 +178,7 @@ def test_fit_exports_the_best_validated_weights_or_the_last(tmp_path, weights):
             "--trainer.max_steps", "4",
             "--trainer.val_check_interval", "1",
             "--checkpoint.save_top_k", "-1",
+            "--checkpoint.mode", "max",
             "--export.weights", weights,
         ]
     )  # fmt: skip
@@ -187,7 +190,8 @@ def test_fit_exports_the_best_validated_weights_or_the_last(tmp_path, weights):
     ckpt = tmp_path / "checkpoints"
     report = json.loads((ckpt / "fit_metrics.json").read_text())
     if weights == "best":
-        step = min(objectives, key=objectives.get)
+        step = max(objectives, key=objectives.get)
+        assert step != 4  # the test tells best from last only if they differ
         assert report["weights"]["checkpoint"] == str(ckpt / f"step{step}.ckpt")
         assert report["weights"]["val_objective"] == pytest.approx(objectives[step], rel=1e-6)
         source = ckpt / f"step{step}.ckpt"
