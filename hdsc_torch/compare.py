@@ -16,7 +16,12 @@ A *suite* (YAML) names a base experiment config and the controllers to compare o
         layer: ../../runs/car_three_obstacles/checkpoints/safety_layer.pt   # a saved SafetyLayer
       - name: policy
         label: learned policy + learned layer
-        checkpoint: ../../runs/car_policy/checkpoints/last.ckpt            # a SafetyLearner checkpoint
+        checkpoint: ../../runs/car_policy/checkpoints                      # a SafetyLearner checkpoint
+
+A `checkpoint` is a `SafetyLearner` checkpoint file (mode b: the layer and its policy), or the checkpoint
+directory of a `fit`, which stands for the checkpoint that fit exported (`fit_metrics.json`: the best
+validation step, or last.ckpt when it exported the last step). Its dt and x0 must be the suite's; it runs
+over the suite's horizon T, which may be longer than the one it was trained on.
 
 Every controller runs the same held-out episodes (the same initial state and Brownian paths: common
 random numbers, never seen in training) and is measured against the *base* config's safe sets, so that a
@@ -118,22 +123,41 @@ class Suite:
         return cls(path, config, n, controllers)
 
 
+def exported_checkpoint(path: Path) -> Path:
+    """`path` itself if it is a checkpoint file; for a fit's checkpoint directory, the checkpoint that fit
+    exported (its `fit_metrics.json`: `weights.checkpoint`, or last.ckpt when it exported the last step)."""
+    if path.is_file():
+        return path
+    if not path.is_dir():
+        raise FileNotFoundError(f"checkpoint {path} does not exist")
+    record = path / "fit_metrics.json"
+    if not record.is_file():
+        raise FileNotFoundError(
+            f"checkpoint directory {path} has no fit_metrics.json (written at the end of `fit`): name a "
+            "checkpoint file instead"
+        )
+    chosen = json.loads(record.read_text())["weights"]["checkpoint"]
+    found = path / (Path(chosen).name if chosen else "last.ckpt")
+    if not found.is_file():
+        raise FileNotFoundError(f"{record} names the checkpoint {found}, which does not exist")
+    return found
+
+
 def build_experiment(suite: Suite, controller: Controller) -> Experiment:
     """The controller's closed loop: the base config with its overrides, its layer or its checkpoint."""
     if controller.checkpoint is not None:
         from hdsc_torch.training import SafetyLearner
 
-        if not controller.checkpoint.is_file():
-            raise FileNotFoundError(f"{controller.name}: checkpoint {controller.checkpoint} does not exist")
-        learner = SafetyLearner.load_from_checkpoint(controller.checkpoint, map_location="cpu")
+        path = exported_checkpoint(controller.checkpoint)
+        learner = SafetyLearner.load_from_checkpoint(path, map_location="cpu")
         experiment = learner.experiment
         base = Experiment.from_config(suite.config)
-        if (experiment.T, experiment.dt) != (base.T, base.dt) or not torch.equal(experiment.x0, base.x0):
+        if experiment.dt != base.dt or not torch.equal(experiment.x0, base.x0):
             raise ValueError(
-                f"{controller.name}: the checkpoint's T, dt and x0 must be the suite's "
-                f"({base.T}, {base.dt}, {base.x0.tolist()}), got ({experiment.T}, {experiment.dt}, "
-                f"{experiment.x0.tolist()})"
+                f"{controller.name}: the checkpoint's dt and x0 must be the suite's "
+                f"({base.dt}, {base.x0.tolist()}), got ({experiment.dt}, {experiment.x0.tolist()})"
             )
+        experiment.set_horizon(base.T)
         experiment.seed = base.seed
         return experiment.eval()
     config = copy.deepcopy(suite.config)

@@ -195,6 +195,11 @@ class Experiment(nn.Module):
             model["layer"] = layer
         return cls(**model)
 
+    def set_horizon(self, T: float) -> None:
+        """Run this closed loop over the horizon T (s) from now on (a policy trained on a shorter one)."""
+        self.T = check_positive("T", T)
+        self.periods = round(self.T / self.dt)
+
     # -- the closed loop ------------------------------------------------------------------------------
     def reference(self, x: torch.Tensor) -> torch.Tensor | None:
         """u_ref at states x: from the policy, or the nominal controller, or None (u_ref = 0)."""

@@ -14,11 +14,18 @@ ids are fixed, held out, and start from x0 exactly.
 |---|---|---|
 | `goal` | d(x_S)/d₀, the final distance | 1 |
 | `goal_integral` | (1/S) Σ_k d(x_k)/d₀, its time integral over T | 1 |
+| `rate` | ρ(x_S)/d₀, ρ = (tol/rate_tol)‖x_R‖ the final rates (0 without `rate_dims`) | 0 |
 | `effort` | (1/S) Σ_k ‖u_k ⊘ ū‖², ū the half-width of the box | 0.01 |
 | `barrier` | Σ_j relu(m − softmin_k h_j(x_k)) / m, softmin at temperature m/4 | 100 |
 | `elastic` | (1/S) Σ_k Σ_j the normalised violation of hard row j (elastic solves) | 100 |
 | `recovery` | (1/S) Σ_k Σ_j log(1 + relu(−min_i ψ_i^j)) | 10 |
 | `slack` | (1/S) Σ_k log(1 + |δ_k|) | 0.1 |
+
+ρ measures the goal's rates (`Goal.rate_dims`, e.g. the pendulum's link velocities) in units of its
+tolerance, so that a rate of `rate_tolerance` counts as much as a distance of `tolerance`; it is off by
+default (weight 0) and asks, where weighted, for arriving at rest rather than passing through. It is
+taken at the final state only: its time integral would be the length of the path, and penalise the
+swing itself (with it, the pendulum's policy learned to stop short of the goal).
 
 Safety terms (h, the elastic violations, the broken levels) dominate the task terms; they are put on h and
 ψ, never on γ/ψ, whose gradient blows up at the boundary. The gains stay positive through their log
@@ -68,6 +75,7 @@ __all__ = [
 LOSS_WEIGHTS = {
     "goal": 1.0,
     "goal_integral": 1.0,
+    "rate": 0.0,
     "effort": 0.01,
     "barrier": 100.0,
     "elastic": 100.0,
@@ -193,12 +201,20 @@ class SafetyLearner(pl.LightningModule):
         terms = {
             "goal": (d[-1] / d0).mean(),
             "goal_integral": (d[1:] / d0).mean(),
+            "rate": traj.x.new_zeros(()),
             "effort": ((traj.u / radius) ** 2).sum(dim=2).mean(),
             "barrier": traj.x.new_zeros(()),
             "elastic": traj.elastic.sum(dim=2).mean(),
             "recovery": torch.log1p(torch.relu(-traj.margin)).sum(dim=2).mean(),
             "slack": torch.log1p(traj.delta.abs()).mean(),
         }
+        goal = self.experiment.goal
+        if goal.rate_dims:
+            assert goal.rate_tolerance is not None
+            rho = (goal.tolerance / goal.rate_tolerance) * torch.linalg.vector_norm(
+                traj.x[-1][:, list(goal.rate_dims)], dim=1
+            )  # (B,)
+            terms["rate"] = (rho / d0).mean()
         if traj.h.shape[2]:
             soft_min = -tau * torch.logsumexp(-traj.h / tau, dim=0)  # (B, K)
             terms["barrier"] = (torch.relu(m - soft_min) / m).sum(dim=1).mean()

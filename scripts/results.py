@@ -6,7 +6,8 @@
 
 It trains what a suite needs when its files are missing (`NEEDS`: `python train.py fit` for the car's
 learned gains, mode a; `--config configs/car_three_obstacles_policy.yaml` for mode b;
-`--config configs/elastic_pendulum_learn.yaml` for the pendulum's learned gains), runs
+`--config configs/elastic_pendulum_learn.yaml` for the pendulum's learned gains,
+`configs/elastic_pendulum_policy.yaml` for its mode b), runs
 `hdsc_torch.compare` on configs/compare/car_three_obstacles.yaml, elastic_pendulum.yaml and elastic_arm.yaml,
 writes tables, figures and its section (`section.md`: the machine, N, the seeds, every constant, the table,
 the figures) to docs/results/<suite>/, and rewrites the part of docs/results.md between the `generated`
@@ -38,7 +39,7 @@ SUITES = ["car_three_obstacles", "elastic_pendulum", "elastic_arm"]
 NEEDS = {
     "car_three_obstacles": {
         ROOT / "runs/car_three_obstacles/checkpoints/safety_layer.pt": ["fit"],
-        ROOT / "runs/car_three_obstacles_policy/checkpoints/last.ckpt": [
+        ROOT / "runs/car_three_obstacles_policy/checkpoints/fit_metrics.json": [
             "fit",
             "--config",
             "configs/car_three_obstacles_policy.yaml",
@@ -49,6 +50,11 @@ NEEDS = {
             "fit",
             "--config",
             "configs/elastic_pendulum_learn.yaml",
+        ],
+        ROOT / "runs/elastic_pendulum_policy/checkpoints/fit_metrics.json": [
+            "fit",
+            "--config",
+            "configs/elastic_pendulum_policy.yaml",
         ],
     },
 }

@@ -14,10 +14,12 @@ from pathlib import Path
 
 import pytest
 import torch
+import yaml
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 import train
 from hdsc_torch import load_safety_layer
+from hdsc_torch.compare import Suite, compare, exported_checkpoint
 from hdsc_torch.experiment import TEST_EPISODES, load_config
 from hdsc_torch.training import SafetyLearner
 
@@ -86,6 +88,22 @@ def test_rollout_gradient_equals_central_finite_differences():
             ours = float(p.grad.view(-1)[i])
             assert abs(ours - fd) <= 1e-2 * abs(fd) + 1e-8, (name, i, ours, fd)
             assert abs(fd) > 1e-4, (name, i)  # every parameter matters here: the test can fail
+
+
+def test_rate_term_measures_the_goal_rates_in_units_of_its_tolerance():
+    """`rate` = ρ(x_S)/d₀, ρ = (tol/rate_tol)|x₁| for the chain's goal with rate_dims [1];
+    without rate_dims it is 0, and its default weight 0 leaves `total` as it was."""
+    task = {"target": [0.8], "dims": [0], "tolerance": 0.05, "rate_dims": [1], "rate_tolerance": 0.2}
+    m = chain_learner(task=task)
+    traj = m.rollout(torch.arange(3), False, None)
+    terms = m.loss_terms(traj)
+    rho = (0.05 / 0.2) * traj.x[-1, :, 1].abs()  # (B,)
+    d0 = (traj.x[0, :, 0] - 0.8).abs()
+    expected = (rho / d0).mean()
+    assert float(terms["rate"]) == pytest.approx(float(expected), rel=1e-12) and float(expected) > 0
+    weighted = chain_learner(task=task, loss={"rate": 2.0}).loss_terms(traj)
+    assert float(weighted["total"] - terms["total"]) == pytest.approx(2 * float(expected), rel=1e-9)
+    assert float(chain_learner().loss_terms(traj)["rate"]) == 0.0
 
 
 def test_rollout_noise_increments_have_variance_sigma2_dt():
@@ -199,11 +217,33 @@ def test_fit_exports_the_best_validated_weights_or_the_last(tmp_path, weights):
         step, source = 4, ckpt / "last.ckpt"
         assert report["weights"]["checkpoint"] is None
     assert report["weights"]["step"] == step
+    assert exported_checkpoint(ckpt) == source  # what a comparison suite's `checkpoint: <dir>` evaluates
     state = torch.load(source, weights_only=False)
     assert state["global_step"] == step
     layer = load_safety_layer(ckpt / "safety_layer.pt")
     for name, value in layer.state_dict().items():
         assert torch.equal(value, state["state_dict"][f"layer.{name}"]), name
+
+
+def test_a_comparison_runs_a_fits_exported_checkpoint_over_the_suites_longer_horizon(smoke_run, tmp_path):
+    """`checkpoint: <fit's checkpoint directory>` in a suite: the learner fit exported, rolled out over the
+    suite's T (1.5 s) rather than the 1 s it was trained on, from the same episodes as the suite's layers."""
+    root, _ = smoke_run
+    config = load_config(SMOKE)
+    config["model"]["T"] = 1.5
+    (tmp_path / "base.yaml").write_text(yaml.safe_dump(config))
+    suite = {
+        "experiment": "base.yaml",
+        "trajectories": 2,
+        "controllers": [{"name": "fit", "checkpoint": str(root / "checkpoints")}, {"name": "base"}],
+    }
+    (tmp_path / "suite.yaml").write_text(yaml.safe_dump(suite))
+    rolls, metrics, _ = compare(Suite.load(tmp_path / "suite.yaml"), progress=False)
+    assert rolls["fit"].x.shape[:2] == rolls["base"].x.shape[:2] == (151, 2)
+    assert torch.equal(rolls["fit"].x[0], rolls["base"].x[0])
+    assert bool(torch.isfinite(rolls["fit"].u).all())
+    assert not torch.equal(rolls["fit"].u, rolls["base"].u)  # the learned gains, not the config's
+    assert set(metrics) == {"fit", "base"}
 
 
 def test_test_subcommand_evaluates_held_out_episodes_from_the_last_checkpoint(smoke_run, capsys):
@@ -249,6 +289,7 @@ def test_learned_layer_drives_an_independent_simulation_in_a_fresh_process(smoke
     script = f"""
 import math, torch
 from hdsc_torch import load_safety_layer
+from hdsc_torch.compare import Suite, compare, exported_checkpoint
 layer = load_safety_layer({str(root / "checkpoints" / "safety_layer.pt")!r})
 x = torch.tensor([[0.0, 0.0, 0.0, 1.0]] * 8, dtype=torch.float64)
 g = torch.Generator().manual_seed(1)

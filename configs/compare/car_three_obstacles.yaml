@@ -27,4 +27,4 @@ controllers:
     layer: ../../runs/car_three_obstacles/checkpoints/safety_layer.pt
   - name: policy
     label: learned policy + learned layer (mode b)
-    checkpoint: ../../runs/car_three_obstacles_policy/checkpoints/last.ckpt
+    checkpoint: ../../runs/car_three_obstacles_policy/checkpoints  # the checkpoint fit exported

@@ -1,6 +1,6 @@
 # The paper's two-link elastic pendulum (configs/elastic_pendulum.yaml: 60 s, dt 0.01 in 4 RK4 sub-steps,
 # σ = 0.05 on the motor channels, Q = I, p = 1000, torques in [−50, 50]), swinging (θ1, θ2) from (−π/2, 0)
-# to (π/2, 0) while |θ1| < π (h = π² − θ1², r_b = 4), five controllers on the same held-out episodes:
+# to (π/2, 0) while |θ1| < π (h = π² − θ1², r_b = 4), six controllers on the same held-out episodes:
 #   python -m hdsc_torch.compare --suite configs/compare/elastic_pendulum.yaml
 # d = 1 makes the CLF ask for progress (with the paper's d = 1000 the row is inactive and the pendulum
 # stays at rest: the last controller); where the Lyapunov tower leaves its domain the QP stays closest
@@ -24,6 +24,9 @@ controllers:
   - name: learned
     label: HD-SCBF/SCLF, learned gains (mode a; trained on 20 s)
     layer: ../../runs/elastic_pendulum_learn/checkpoints/safety_layer.pt
+  - name: policy
+    label: learned policy + learned layer (mode b; trained on 10 s)
+    checkpoint: ../../runs/elastic_pendulum_policy/checkpoints  # the checkpoint fit exported
   - name: paper
     label: HD-SCBF/SCLF, the paper's d = 1000
     set: {}
