@@ -289,7 +289,6 @@ def test_learned_layer_drives_an_independent_simulation_in_a_fresh_process(smoke
     script = f"""
 import math, torch
 from hdsc_torch import load_safety_layer
-from hdsc_torch.compare import Suite, compare, exported_checkpoint
 layer = load_safety_layer({str(root / "checkpoints" / "safety_layer.pt")!r})
 x = torch.tensor([[0.0, 0.0, 0.0, 1.0]] * 8, dtype=torch.float64)
 g = torch.Generator().manual_seed(1)
