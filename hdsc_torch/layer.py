@@ -292,6 +292,24 @@ class SafetyLayer(nn.Module):
                 label = name if i is None else f"{name}[{i}]"
                 raise ValueError(f"{label}: {err}") from None
 
+    def barrier_capacity(self, result: SafetyResult) -> torch.Tensor:
+        """The box's headroom for each hard row of a solve (B, K): κ_k = max over u_lo ≤ u ≤ u_hi of
+        (a_k + b_kᵀu) / ‖(a_k, b_k)‖, attained with each u_i at its bound in the sign of b_ki (+inf where
+        that bound is infinite; 0 where tower k is out of its domain).
+
+        κ_k ≤ 0 where row k alone cannot hold within the box: the cause of an infeasible step when one row
+        is active. Differentiable; a diagnostic, computed only when asked for.
+        """
+        a, b = result.a, result.b
+        lo, hi = self.u_lo.to(b.dtype), self.u_hi.to(b.dtype)
+        bound = torch.where(b > 0, hi, torch.where(b < 0, lo, torch.zeros_like(b)))  # (B, K, m)
+        finite = torch.isfinite(bound)
+        best = a + (b * torch.where(finite, bound, torch.zeros_like(bound))).sum(dim=2)
+        norm = torch.linalg.vector_norm(torch.cat([a[..., None], b], dim=-1), dim=-1)
+        capacity = best / norm.clamp_min(1e-300)
+        capacity = torch.where(finite.all(dim=2), capacity, torch.full_like(capacity, math.inf))
+        return torch.where(result.barrier_in_domain, capacity, torch.zeros_like(capacity))
+
     def _check_inputs(self, x: torch.Tensor, u_ref: torch.Tensor | None) -> torch.Tensor:
         """Check x and u_ref with one host synchronisation; return u_ref in float64 (zeros for None)."""
         system, m = self.system, self.system.control_dim

@@ -7,7 +7,8 @@
 It trains what a suite needs when its files are missing (`NEEDS`: `python train.py fit` for the car's
 learned gains, mode a; `--config configs/car_three_obstacles_policy.yaml` for mode b;
 `--config configs/elastic_pendulum_learn.yaml` for the pendulum's learned gains,
-`configs/elastic_pendulum_policy.yaml` for its mode b), runs
+`configs/elastic_pendulum_policy.yaml` for its mode b, `configs/elastic_arm_learn.yaml` and
+`configs/elastic_arm_policy.yaml` for the arm's), runs
 `hdsc_torch.compare` on configs/compare/car_three_obstacles.yaml, elastic_pendulum.yaml and elastic_arm.yaml,
 writes tables, figures and its section (`section.md`: the machine, N, the seeds, every constant, the table,
 the figures) to docs/results/<suite>/, and rewrites the part of docs/results.md between the `generated`
@@ -55,6 +56,18 @@ NEEDS = {
             "fit",
             "--config",
             "configs/elastic_pendulum_policy.yaml",
+        ],
+    },
+    "elastic_arm": {
+        ROOT / "runs/elastic_arm_learn/checkpoints/safety_layer.pt": [
+            "fit",
+            "--config",
+            "configs/elastic_arm_learn.yaml",
+        ],
+        ROOT / "runs/elastic_arm_policy/checkpoints/fit_metrics.json": [
+            "fit",
+            "--config",
+            "configs/elastic_arm_policy.yaml",
         ],
     },
 }

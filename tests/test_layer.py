@@ -109,6 +109,36 @@ def test_infeasible_samples_are_flagged_never_nan_elastic_reports_violation():
         single_barrier_layer(mode="strict", **tight).solve(x)
 
 
+def test_barrier_capacity_is_the_rows_best_value_in_the_box_and_its_sign_is_feasibility():
+    """κ_k = max over the box of the normalised row k, against a 201 × 201 scan of the box (an LP over a box
+    attains its maximum at a vertex, which the scan contains); one row: infeasible exactly where κ ≤ 0."""
+    tight = dict(u_lo=[-0.05, -0.05], u_hi=[0.05, 0.05])
+    layer = single_barrier_layer(**tight)
+    x = near_obstacle_states(400, layer)
+    res = layer.solve(x)
+    kappa = layer.barrier_capacity(res).detach()[:, 0]
+    grid = torch.linspace(-0.05, 0.05, 201, dtype=D)
+    uu = torch.cartesian_prod(grid, grid)  # (201², 2)
+    a, b = res.a.detach()[:, 0], res.b.detach()[:, 0]
+    scan = (a[:, None] + b @ uu.T).max(dim=1).values / torch.linalg.vector_norm(
+        torch.cat([a[:, None], b], 1), dim=1
+    )
+    torch.testing.assert_close(kappa, scan, atol=1e-12, rtol=1e-12)
+    assert bool(((kappa > 0) == res.feasible).all()) and 0 < int((kappa <= 0).sum()) < x.shape[0]
+    # differentiable with respect to the gains; +inf where the bound it would use is infinite
+    kappa_sum = layer.barrier_capacity(res).sum()
+    kappa_sum.backward()
+    assert all(
+        p.grad is not None and bool(torch.isfinite(p.grad).all())
+        for p in layer.parameters()
+        if p.requires_grad
+    )
+    open_box = single_barrier_layer(u_lo=[-0.05, -0.05], u_hi=[0.05, float("inf")])
+    res_open = open_box.solve(x)
+    kappa_open, b_open = open_box.barrier_capacity(res_open).detach()[:, 0], res_open.b.detach()[:, 0]
+    torch.testing.assert_close(torch.isinf(kappa_open), b_open[:, 1] > 0)
+
+
 def test_row_without_control_authority():
     """h = 1 − θ² has r = 1 through u_θ, whose column of G is v: at v = 0 the row has b = 0 exactly."""
     car = Unicycle(sigma=0.1)

@@ -1,0 +1,54 @@
+# Mode (b) on the coupled elastic arm (configs/elastic_arm.yaml): a policy network π_θ(x) (tanh MLP 64-64,
+# scaled into the torque box) gives u_ref and is trained jointly with every gain of the layer, from the
+# hand-set gains of the comparison (γ = α = υ = β = 1, d = 1, `lyapunov_fallback: reference`), on a 10 s
+# horizon (the held-out metrics fit prints are at 10 s; the comparison suite measures it at 20 s).
+# `python train.py fit --config configs/elastic_arm_policy.yaml` (40 minutes on 2 CPU cores, about 70 s per
+# step; it exported its best validation step, 20: 236/1000 held-out goals at 10 s, docs/closed_loop.md §9).
+seed_everything: 0
+trainer:
+  max_steps: 30
+  val_check_interval: 10
+  check_val_every_n_epoch: null
+  num_sanity_val_steps: 0
+  log_every_n_steps: 1
+  enable_model_summary: false
+  default_root_dir: runs/elastic_arm_policy
+model:
+  layer:
+    system:
+      class: ElasticArm
+      kwargs: {m1: 1.0, m2: 0.5, l1: 1.0, l2: 1.0, g: 9.81, Jm: 0.1, k: 100.0, xi: 1.0, sigma: 0.05}
+    barriers:
+      - function: {class: Ball, kwargs: {center: [0.0], radius: 3.141592653589793, dims: [0], safe: inside}}
+        relative_degree: 4
+        gamma: [1.0, 1.0, 1.0, 1.0]
+        alpha: [1.0, 1.0, 1.0, 1.0]
+    lyapunov:
+      function: {class: QuadraticLyapunov, kwargs: {goal: [1.5707963267948966, 0.0], dims: [0, 1], weight: 0.5}}
+      relative_degree: 4
+      upsilon: [1.0, 1.0, 1.0]
+      beta: [1.0, 1.0, 1.0]
+      d: 1.0
+    lyapunov_fallback: reference
+    Q: [1.0, 1.0]
+    p: 1000.0
+    u_lo: [-50.0, -50.0]
+    u_hi: [50.0, 50.0]
+  task:
+    target: [1.5707963267948966, 0.0]
+    dims: [0, 1]
+    tolerance: 0.1
+    rate_dims: [4, 5]
+    rate_tolerance: 0.2
+  x0: [-1.5707963267948966, 0.0, -1.5707963267948966, 0.0, 0.0, 0.0, 0.0, 0.0]
+  T: 10.0
+  policy: {hidden: [64, 64]}
+  policy_lr: 0.003
+  dt: 0.01
+  state_grad_clip: 0.1  # per-trajectory clip of the gradient into each state (hdsc_torch.sim.rollout)
+  checkpoint_every: 500
+data:
+  batch_size: 8
+  train_episodes: 40
+  val_episodes: 16
+  test_episodes: 1000
