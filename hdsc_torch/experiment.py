@@ -52,6 +52,7 @@ TRAINING_KEYS = frozenset(
         "checkpoint_every",
         "truncate_every",
         "state_grad_clip",
+        "causal_safety",
         "figure_trajectories",
     }
 )

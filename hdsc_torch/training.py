@@ -21,6 +21,10 @@ ids are fixed, held out, and start from x0 exactly.
 | `recovery` | (1/S) Σ_k Σ_j log(1 + relu(−min_i ψ_i^j)) | 10 |
 | `slack` | (1/S) Σ_k log(1 + |δ_k|) | 0.1 |
 
+With `causal_safety` the `elastic` and `recovery` terms judge each state the closed loop visited after x_0
+with the gains held fixed (`SafetyLearner._frozen_safety_terms`): they then ask the gains to avoid such
+states, not to redefine the certificate at them.
+
 ρ measures the goal's rates (`Goal.rate_dims`, e.g. the pendulum's link velocities) in units of its
 tolerance, so that a rate of `rate_tolerance` counts as much as a distance of `tolerance`; it is off by
 default (weight 0) and asks, where weighted, for arriving at rest rather than passing through. It is
@@ -108,6 +112,10 @@ class SafetyLearner(pl.LightningModule):
             through time, `hdsc_torch.sim.rollout`); None: exact gradients through the whole horizon.
         state_grad_clip: clip, per trajectory, the norm of the gradient flowing back into each state
             (`hdsc_torch.sim.rollout`); None: exact gradients.
+        causal_safety: evaluate the `elastic` and `recovery` terms with the towers' gains held fixed
+            (`_frozen_safety_terms`), so that they reach the gains only through the closed loop's states
+            and controls; False: the rollout's own values, whose direct derivative in the gains rewards
+            redefining the certificate at a state rather than avoiding the state.
         seed: the global seed of the episodes (with the episode id it seeds each episode's generator).
         figure_trajectories: how many validation trajectories the TensorBoard figures draw.
     """
@@ -132,6 +140,7 @@ class SafetyLearner(pl.LightningModule):
         checkpoint_every: int | None = None,
         truncate_every: int | None = None,
         state_grad_clip: float | None = None,
+        causal_safety: bool = False,
         seed: int = 0,
         figure_trajectories: int = 7,
     ):
@@ -163,6 +172,9 @@ class SafetyLearner(pl.LightningModule):
         self.state_grad_clip = (
             None if state_grad_clip is None else check_positive("model.state_grad_clip", state_grad_clip)
         )
+        if not isinstance(causal_safety, bool):
+            raise ValueError(f"model.causal_safety must be true or false, got {causal_safety!r}")
+        self.causal_safety = causal_safety
         self.figure_trajectories = check_count("model.figure_trajectories", figure_trajectories)
         self._noise_fingerprint: float | None = None
 
@@ -218,8 +230,50 @@ class SafetyLearner(pl.LightningModule):
         if traj.h.shape[2]:
             soft_min = -tau * torch.logsumexp(-traj.h / tau, dim=0)  # (B, K)
             terms["barrier"] = (torch.relu(m - soft_min) / m).sum(dim=1).mean()
+            if self.causal_safety:
+                terms.update(self._frozen_safety_terms(traj))
         terms["total"] = sum(self.weights[k] * v for k, v in terms.items())
         return terms
+
+    def _frozen_safety_terms(self, traj: Trajectory) -> dict[str, torch.Tensor]:
+        """The `elastic` and `recovery` terms with the towers judged at fixed gains θ̄ = θ.detach() at every
+        state the closed loop reached (k ≥ 1); at x_0, which no control caused, the rollout's own values:
+
+            elastic  = (1/S) Σ_k Σ_j max(0, −(a_j + b_jᵀu_k)) / ‖(a_j, b_j)‖   at (x_k; θ̄), in-domain rows
+                       of the periods the QP solved elastically (infeasible)
+            recovery = (1/S) Σ_k Σ_j log(1 + max(0, −min_i ψ_i^j(x_k; θ̄)))
+
+        The same values as the rollout's own terms; for k ≥ 1 the gradient reaches θ only through x_k and
+        u_k. At a fixed state every level grows with α_i and the top row's box shortfall shrinks (measured
+        at the infeasible states of the learned three-obstacle car: ∂(violation)/∂log α_0 ≈ −175 … −200,
+        docs/closed_loop.md §7), so the rollout's own terms ask for larger α, which makes the car approach
+        faster and meet more such states; judged at fixed gains they can only ask the closed loop to avoid
+        them. At x_0 the direct term is the right one: only the gains can keep x_0 inside ∩C_i (a frozen
+        judge let a run move x_0 out of C_1 of the first obstacle). One batched tower evaluation at the
+        S·B visited states, without gradients into θ.
+        """
+        S, B, n = traj.x.shape[0] - 1, traj.x.shape[1], traj.x.shape[2]
+        x, u = traj.x[:-1].reshape(S * B, n), traj.u.reshape(S * B, -1)
+        frozen = {f"layer.{name}": p.detach() for name, p in self.layer.named_parameters()}
+        rows = torch.func.functional_call(_RowsOf(self.layer), frozen, (x,))
+        alive = traj.alive.reshape(S * B, 1)
+        infeasible = alive & ~traj.flags["feasible"].reshape(S * B, 1)
+        value = rows.a + (rows.b * u[:, None, :].to(rows.b.dtype)).sum(dim=2)  # (S·B, K)
+        norm = torch.linalg.vector_norm(torch.cat([rows.a[..., None], rows.b], dim=-1), dim=-1)
+        # only the periods the QP solved elastically, as in the rollout's term: a feasible period's active
+        # rows sit at value = 0 up to round-off, and must not pass their gradient through relu
+        ok = rows.in_domain & infeasible
+        shortfall = torch.relu(-torch.where(ok, value, torch.zeros_like(value)))
+        elastic = shortfall / torch.where(ok, norm, torch.ones_like(norm)).clamp_min(1e-300)
+        elastic = elastic.reshape(S, B, -1)
+        margin = torch.where(torch.isfinite(rows.margin), rows.margin, torch.zeros_like(rows.margin))
+        margin = margin.reshape(S, B, -1)
+        elastic = torch.cat([traj.elastic[:1], elastic[1:]])
+        margin = torch.cat([traj.margin[:1], margin[1:]])
+        return {
+            "elastic": elastic.sum(dim=2).mean(),
+            "recovery": torch.log1p(torch.relu(-margin)).sum(dim=2).mean(),
+        }
 
     def rates(self, traj: Trajectory) -> dict[str, float]:
         """Violation and goal-reached rates over the batch, and per-period step rates."""
@@ -347,6 +401,18 @@ class SafetyLearner(pl.LightningModule):
             flat = torch.cat([p.detach().flatten().cpu() for p in self.parameters()])
             payload = {"parameters": flat, "noise_fingerprint": self._noise_fingerprint}
             write_atomic(out / f"rank{self.trainer.global_rank}.pt", lambda fh: torch.save(payload, fh))
+
+
+class _RowsOf(torch.nn.Module):
+    """The layer's tower rows at states it has checked (`SafetyLayer._rows`), as a module for
+    `torch.func.functional_call` (`SafetyLearner._frozen_safety_terms`)."""
+
+    def __init__(self, layer: torch.nn.Module):
+        super().__init__()
+        self.layer = layer
+
+    def forward(self, x: torch.Tensor):
+        return self.layer._rows(x)
 
 
 class EpisodeData(pl.LightningDataModule):

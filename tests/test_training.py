@@ -90,6 +90,59 @@ def test_rollout_gradient_equals_central_finite_differences():
             assert abs(fd) > 1e-4, (name, i)  # every parameter matters here: the test can fail
 
 
+def _judged_elastic(judge, traj, infeasible) -> float:
+    """An independent value of the causal `elastic` term: (1/S) Σ_k max(0, −(a + bᵀu_k)) / ‖(a, b)‖ over the
+    periods `infeasible` (S, B), with the rows of `judge` (a frozen copy of the layer) at the states the
+    loop reached (k ≥ 1) and the rollout's own value at x_0."""
+    S, B, n = traj.x.shape[0] - 1, traj.x.shape[1], traj.x.shape[2]
+    r = judge.solve(traj.x[:-1].reshape(S * B, n).detach())
+    value = r.a + (r.b * traj.u.detach().reshape(S * B, 1, -1)).sum(dim=2)
+    norm = torch.linalg.vector_norm(torch.cat([r.a[..., None], r.b], dim=-1), dim=-1)
+    ok = r.barrier_in_domain & (traj.alive & infeasible).reshape(S * B, 1)
+    shortfall = torch.where(ok, torch.relu(-value) / norm, torch.zeros_like(value)).reshape(S, B, -1)
+    shortfall[0] = traj.elastic[0].detach()
+    return float(shortfall.sum(dim=2).mean())
+
+
+def test_causal_safety_judges_the_visited_states_at_fixed_gains():
+    """With `causal_safety` the elastic and recovery terms keep their values, and the gradient of the
+    elastic term in the gains is that of the rollout judged by a frozen copy of the layer after x_0 (central
+    differences with common random numbers, over the periods that were infeasible: at a feasible period's
+    active row the judged shortfall has a kink at 0), which differs from the rollout's own gradient by the
+    direct term."""
+    import copy
+
+    m = chain_learner(causal_safety=True)
+    plain = chain_learner()
+    ids = torch.arange(6)
+    traj = m.rollout(ids, False, None)
+    ours, theirs = m.loss_terms(traj), plain.loss_terms(traj)
+    assert float(ours["elastic"].detach()) > 0  # some periods were infeasible: the term is exercised
+    for key in ("elastic", "recovery", "total"):
+        assert float(ours[key]) == pytest.approx(float(theirs[key]), rel=1e-12, abs=1e-15), key
+    judge = copy.deepcopy(m.layer).requires_grad_(False)
+    infeasible = ~traj.flags["feasible"]
+    assert _judged_elastic(judge, traj, infeasible) == pytest.approx(float(ours["elastic"]), rel=1e-9)
+    params = dict(m.layer.named_parameters())
+    causal = torch.autograd.grad(ours["elastic"], list(params.values()), retain_graph=True)
+    total = torch.autograd.grad(theirs["elastic"], list(params.values()), allow_unused=True)
+    eps, differs = 1e-5, 0
+    for (name, p), g, g_total in zip(params.items(), causal, total, strict=True):
+        for i in range(p.numel()):
+            with torch.no_grad():
+                p.view(-1)[i] += eps
+                plus = _judged_elastic(judge, m.rollout(ids, False, None), infeasible)
+                p.view(-1)[i] -= 2 * eps
+                minus = _judged_elastic(judge, m.rollout(ids, False, None), infeasible)
+                p.view(-1)[i] += eps
+            fd = (plus - minus) / (2 * eps)
+            grad = float(g.view(-1)[i])
+            assert abs(grad - fd) <= 1e-2 * abs(fd) + 1e-8, (name, i, grad, fd)
+            direct = float(g_total.view(-1)[i]) if g_total is not None else 0.0
+            differs += abs(direct - fd) > 1e-2 * abs(fd) + 1e-6
+    assert differs  # the rollout's own gradient has the direct term: the two are different objectives
+
+
 def test_rate_term_measures_the_goal_rates_in_units_of_its_tolerance():
     """`rate` = ρ(x_S)/d₀, ρ = (tol/rate_tol)|x₁| for the chain's goal with rate_dims [1];
     without rate_dims it is 0, and its default weight 0 leaves `total` as it was."""
