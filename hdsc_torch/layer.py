@@ -253,10 +253,12 @@ class SafetyLayer(nn.Module):
             idx = torch.nonzero(bad).flatten()
             if self.mode == "strict":
                 raise InfeasibleQPError(idx.tolist(), x.shape[0])
-            u_el, delta_el, ok = self._solve_qp(_take(rows, idx), lyapunov_on[idx], target[idx], soft=True)
+            u_el, delta_el, _ = self._solve_qp(_take(rows, idx), lyapunov_on[idx], target[idx], soft=True)
             # the elastic problem is feasible by construction; should the solver still fail, the control
-            # at least respects the actuator bounds (the sample stays flagged infeasible)
-            u_el = torch.where(ok[:, None], u_el, self._clip(u_el))
+            # at least respects the actuator bounds (the sample stays flagged infeasible). Either way the
+            # box is exact: the solver's tolerance left a bound exceeded by 1.1e−12 on one CPU, and at an
+            # active bound the QP's derivative in that coordinate is 0, as the clip's is.
+            u_el = self._clip(u_el)
             u = u.index_put((idx,), u_el)
             delta = delta.index_put((idx,), delta_el)
         violation = torch.relu(-(rows.a + torch.einsum("bkm,bm->bk", rows.b, u)))
