@@ -7,7 +7,7 @@
 # held-out episodes). Training learns every gain and d.
 seed_everything: 0
 trainer:
-  max_steps: 30
+  max_steps: 20  # 30 steps picked step 20 (best val/objective) on the slower machine of docs/closed_loop.md §7
   val_check_interval: 10
   check_val_every_n_epoch: null
   num_sanity_val_steps: 0
