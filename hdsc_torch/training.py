@@ -230,7 +230,7 @@ class SafetyLearner(pl.LightningModule):
         if traj.h.shape[2]:
             soft_min = -tau * torch.logsumexp(-traj.h / tau, dim=0)  # (B, K)
             terms["barrier"] = (torch.relu(m - soft_min) / m).sum(dim=1).mean()
-            if self.causal_safety:
+            if self.causal_safety and torch.is_grad_enabled():  # without gradients the values are the same
                 terms.update(self._frozen_safety_terms(traj))
         terms["total"] = sum(self.weights[k] * v for k, v in terms.items())
         return terms
