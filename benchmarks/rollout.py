@@ -1,18 +1,23 @@
-"""The closed-loop step in training, measured side by side in one run (float64, CPU).
+"""The closed-loop period, eager and compiled, measured side by side in one run (float64).
 
-    python benchmarks/rollout.py [--periods 100] [--memory]
+    python benchmarks/rollout.py [--periods 50] [--threads N] [--device cpu|cuda] [--batches 32 256]
+                                 [--memory] [--no-qp]
 
-1. **Throughput**: closed-loop steps per second (batch × periods / s) of `hdsc_torch.sim.rollout`, without
-   gradients (`torch.no_grad`) and with them (forward and backward of the training loss), for the
-   three-obstacle car (configs/car_three_obstacles.yaml, batch 32 and 256) and the elastic pendulum
-   (configs/elastic_pendulum.yaml, batch 32, 4 RK4 sub-steps per period).
-2. **Where a step's time goes**: the share of the forward time spent in the towers (`SafetyLayer._rows`),
-   the QP (`SafetyLayer._solve_qp`, elastic re-solves included), the integrator (`Integrator.step`) and
-   the rest (target, masks, bookkeeping), car, batch 256, without gradients.
+1. **The period, eager against compiled**: milliseconds per control period of a training rollout
+   (`Experiment.rollout`, `hdsc_torch.sim.simulate`) without gradients (`torch.no_grad`) and with them
+   (forward and backward of the training loss), for the three-obstacle car (configs/car_three_obstacles.yaml)
+   at each batch size of `--batches` and the elastic pendulum (configs/elastic_pendulum.yaml, batch 32, 4 RK4
+   sub-steps per period); eager (`compile: false`) next to compiled (`compile: true`, `hdsc_torch.sim`,
+   compiled periods), the ratio, and the compile time of each program (the first call's wall time less
+   its periods at the measured rate; inductor's on-disk cache makes a second process's compile shorter).
+2. **Where an eager forward period's time goes**: the share of the forward time spent in the towers
+   (`SafetyLayer._rows`), the QP (`SafetyLayer._solve_qp`, elastic re-solves included), the integrator
+   (`Integrator.step`) and the rest (target, masks, bookkeeping), car, batch 256, without gradients.
 3. **The QP on real closed-loop states**: the QPs the three-obstacle car's layer posed during a rollout
-   (batch 1024, 8 rows, 3 variables), solved again by the exact backend and by qpth (its default settings,
-   `QPFunction()`, and the package's qpth backend), forward and forward + backward, and the accuracy of
-   each against quadprog.
+   (batch 1024, 8 rows, 3 variables), solved again by the exact backend (eager), by the fixed-candidate-list
+   solver of the compiled period (`solve_fixed`, through `torch.compile`) and by qpth (its default
+   settings, `QPFunction()`, and the package's qpth backend), forward and forward + backward, and the
+   accuracy of each against quadprog.
 4. With `--memory`: the peak resident memory of one 8 s car training rollout (800 periods, batch 256,
    forward + backward) without and with checkpointing (windows of 100 periods), each in a fresh process.
 """
@@ -35,29 +40,49 @@ from hdsc_torch import qp
 from hdsc_torch.experiment import load_config
 from hdsc_torch.integrators import Integrator
 from hdsc_torch.layer import SafetyLayer
+from hdsc_torch.qp import _common as qp_common
+from hdsc_torch.qp import _exact as qp_exact
 from hdsc_torch.qp.testing import quadprog_reference
+from hdsc_torch.sim import Backprop
 from hdsc_torch.training import SafetyLearner
 
 ROOT = Path(__file__).resolve().parents[1]
 D = torch.float64
 
 
-def learner(name: str) -> SafetyLearner:
-    return SafetyLearner(**load_config(ROOT / "configs" / f"{name}.yaml")["model"])
+def learner(name: str, device: str = "cpu") -> SafetyLearner:
+    return SafetyLearner(**load_config(ROOT / "configs" / f"{name}.yaml")["model"]).to(device)
 
 
-def throughput(m: SafetyLearner, batch: int, periods: int, grad: bool, checkpoint_every: int | None) -> float:
-    ids = torch.arange(batch)
-    x0, noise = m.experiment.episodes(ids, spread=False)
+def rollout_seconds(m: SafetyLearner, batch: int, periods: int, grad: bool, compiled: bool) -> float:
+    """Wall seconds of one rollout of `periods` periods at `batch` (forward, or forward + backward)."""
+    m.experiment.compile = compiled
+    x0, noise = m.experiment.episodes(torch.arange(batch), spread=False)
     noise = noise[:periods]
+    _sync(x0)
     start = time.perf_counter()
     if grad:
-        traj = m.experiment.rollout(x0, noise, checkpoint_every=checkpoint_every)
+        traj = m.experiment.rollout(x0, noise, Backprop(state_grad_clip=m.state_grad_clip))
         m.loss_terms(traj)["total"].backward()
     else:
         with torch.no_grad():
             m.experiment.rollout(x0, noise)
-    return batch * periods / (time.perf_counter() - start)
+    _sync(x0)
+    return time.perf_counter() - start
+
+
+def _sync(x: torch.Tensor) -> None:
+    if x.is_cuda:
+        torch.cuda.synchronize()
+
+
+def period_times(m: SafetyLearner, batch: int, periods: int, grad: bool, compiled: bool, rounds: int = 3):
+    """(ms per period, compile seconds or None): the median of `rounds` rollouts after a first call, whose
+    excess over the median is the compile time (compiled) or warm-up (eager)."""
+    first = rollout_seconds(m, batch, periods, grad, compiled)
+    times = [rollout_seconds(m, batch, periods, grad, compiled) for _ in range(rounds)]
+    med = statistics.median(times)
+    return 1e3 * med / periods, (max(0.0, first - med) if compiled else None)
 
 
 def shares(m: SafetyLearner, batch: int, periods: int) -> dict[str, float]:
@@ -83,7 +108,7 @@ def shares(m: SafetyLearner, batch: int, periods: int) -> dict[str, float]:
     )
     try:
         start = time.perf_counter()
-        throughput(m, batch, periods, grad=False, checkpoint_every=None)
+        rollout_seconds(m, batch, periods, grad=False, compiled=False)
         total = time.perf_counter() - start
     finally:
         SafetyLayer._rows, SafetyLayer._solve_qp, Integrator.step = (
@@ -112,7 +137,7 @@ def real_qps(m: SafetyLearner, batch: int, periods: int):
 
     layer_module.qp.solve = capture
     try:
-        throughput(m, batch, periods, grad=False, checkpoint_every=None)
+        rollout_seconds(m, batch, periods, grad=False, compiled=False)
     finally:
         layer_module.qp.solve = original
     return captured
@@ -139,7 +164,7 @@ def memory_case(checkpoint_every: str) -> None:
     ck = None if checkpoint_every == "none" else int(checkpoint_every)
     before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     t0 = time.perf_counter()
-    traj = m.rollout(torch.arange(256), False, ck)
+    traj = m.rollout(torch.arange(256), False, ck, None, m.state_grad_clip)
     m.loss_terms(traj)["total"].backward()
     seconds = time.perf_counter() - t0
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
@@ -148,28 +173,40 @@ def memory_case(checkpoint_every: str) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--periods", type=int, default=100, help="periods per throughput measurement")
+    ap.add_argument("--periods", type=int, default=50, help="periods per measured rollout")
+    ap.add_argument("--batches", type=int, nargs="+", default=[32, 256], help="the car's batch sizes")
+    ap.add_argument("--threads", type=int, default=None, help="intra-op threads (default: torch's)")
+    ap.add_argument("--device", default="cpu", help="cpu or cuda")
     ap.add_argument("--memory", action="store_true", help="also measure the peak memory (two 8 s rollouts)")
+    ap.add_argument("--no-qp", action="store_true", help="skip the QP comparison on real states")
     ap.add_argument("--memory-child", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.memory_child:
         memory_case(args.memory_child)
         return
-    print(f"torch {torch.__version__}, float64, CPU, {torch.get_num_threads()} threads\n")
-    car, pend = learner("car_three_obstacles"), learner("elastic_pendulum")
-    print("## Throughput (closed-loop steps per second = batch × periods / s)\n")
-    print("| system | batch | no gradients | with gradients (fwd+bwd) | ms per period with gradients |")
-    print("|---|---|---|---|---|")
-    for name, m, batch, periods in (
-        ("car, 3 obstacles", car, 32, args.periods),
-        ("car, 3 obstacles", car, 256, args.periods),
-        ("pendulum", pend, 32, max(20, args.periods // 2)),
-    ):
-        throughput(m, batch, 5, False, None)  # warm-up
-        fwd = throughput(m, batch, periods, False, None)
-        both = throughput(m, batch, periods, True, None)
-        print(f"| {name} | {batch} | {fwd:,.0f} | {both:,.0f} | {1e3 * batch / both:.1f} |")
-    print("\n## Where a forward step's time goes (car, batch 256, no gradients)\n")
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    print(f"torch {torch.__version__}, float64, {args.device}, {torch.get_num_threads()} threads\n")
+    car, pend = learner("car_three_obstacles", args.device), learner("elastic_pendulum", args.device)
+    print("## The period, eager against compiled (ms per control period)\n")
+    print(
+        "| system | batch | gradients | eager | compiled | eager / compiled | compile (s) |\n"
+        "|---|---|---|---|---|---|---|"
+    )
+    cases = [("car, 3 obstacles", car, b, args.periods) for b in args.batches]
+    cases.append(("pendulum", pend, 32, max(10, args.periods // 2)))
+    for name, m, batch, periods in cases:
+        for grad in (False, True):
+            eager, _ = period_times(m, batch, periods, grad, compiled=False)
+            comp, seconds = period_times(m, batch, periods, grad, compiled=True)
+            label = "fwd+bwd" if grad else "fwd"
+            print(
+                f"| {name} | {batch} | {label} | {eager:.2f} | {comp:.2f} | {eager / comp:.1f} "
+                f"| {seconds:.0f} |"
+            )
+    if args.device != "cpu":
+        return
+    print("\n## Where an eager forward period's time goes (car, batch 256, no gradients)\n")
     s = shares(car, 256, args.periods)
     print("| towers | QP | integrator | rest | ms per period |")
     print("|---|---|---|---|---|")
@@ -177,14 +214,38 @@ def main() -> None:
         f"| {100 * s['towers']:.0f} % | {100 * s['QP']:.0f} % | {100 * s['integrator']:.0f} % | "
         f"{100 * s['rest']:.0f} % | {s['ms_per_period']:.2f} |"
     )
+    if not args.no_qp:
+        real_qp_table(car)
+    if args.memory:
+        print("\n## Peak memory of one 8 s car training rollout (800 periods, batch 256, fwd+bwd)\n")
+        print("| checkpointing | peak RSS growth in the rollout (MB) | process peak RSS (MB) | seconds |")
+        print("|---|---|---|---|")
+        for ck in ("none", "100"):
+            out = subprocess.run(
+                [sys.executable, __file__, "--memory-child", ck], capture_output=True, text=True, check=True
+            ).stdout.split()
+            label = "whole graph" if ck == "none" else f"windows of {ck} periods"
+            print(f"| {label} | {out[0]} | {out[1]} | {out[2]} |")
+
+
+def real_qp_table(car: SafetyLearner) -> None:
     print("\n## The QP on real closed-loop states (three-obstacle car, batch 1024, per call)\n")
     inputs = real_qps(car, 1024, 400)
     from qpth.qp import QPFunction
 
     e = torch.empty(0, dtype=D)
+    layer = car.layer
+    layer.prepare_traced(car.experiment.x0[None])
+    table = layer._tables[(False, "cpu")]
+    Q_inv = torch.linalg.inv(inputs[0][0][0])  # every captured QP has the same objective, H = diag(Q, p s²)
 
     def exact(Q, q, G, h):
         return qp.solve(Q, q, G, h, backend="exact").z
+
+    def fixed(Q, q, G, h):
+        return qp_exact.solve_fixed(qp_common.Problem(Q.expand(q.shape[0], -1, -1), q, G, h), table, Q_inv).z
+
+    fixed_compiled = torch.compile(fixed, dynamic=False)
 
     def qpth_backend(Q, q, G, h):
         return qp.solve(Q, q, G, h, backend="qpth").z
@@ -197,11 +258,19 @@ def main() -> None:
         f"{len(inputs)} batches of {inputs[0][1].shape[0]} QPs, {inputs[0][2].shape[1]} rows, "
         f"{inputs[0][1].shape[1]} variables\n"
     )
-    print("| solver | forward (ms) | forward+backward (ms) | × exact (f+b) | max ‖z − z_quadprog‖∞ |")
+    print(
+        "| solver | forward (ms) | forward+backward (ms) | qpth default / this (f+b) "
+        "| max ‖z − z_quadprog‖∞ |"
+    )
     print("|---|---|---|---|---|")
     rows = []
+    t0 = time.perf_counter()
+    time_qp(fixed_compiled, inputs[:1], 1, True)
+    time_qp(fixed_compiled, inputs[:1], 1, False)
+    compile_s = time.perf_counter() - t0
     for label, fn in (
-        ("exact", exact),
+        ("exact (eager)", exact),
+        (f"exact, fixed candidate list, compiled ({compile_s:.0f} s to compile)", fixed_compiled),
         ("qpth (QPFunction(), defaults)", qpth_default),
         ("qpth backend", qpth_backend),
     ):
@@ -213,18 +282,9 @@ def main() -> None:
                 for inp, r in zip(inputs, ref, strict=True)
             )
         rows.append((label, f, fb, err))
+    qpth_fb = rows[2][2]
     for label, f, fb, err in rows:
-        print(f"| {label} | {1e3 * f:.2f} | {1e3 * fb:.2f} | {fb / rows[0][2]:.1f} | {err:.1e} |")
-    if args.memory:
-        print("\n## Peak memory of one 8 s car training rollout (800 periods, batch 256, fwd+bwd)\n")
-        print("| checkpointing | peak RSS growth in the rollout (MB) | process peak RSS (MB) | seconds |")
-        print("|---|---|---|---|")
-        for ck in ("none", "100"):
-            out = subprocess.run(
-                [sys.executable, __file__, "--memory-child", ck], capture_output=True, text=True, check=True
-            ).stdout.split()
-            label = "whole graph" if ck == "none" else f"windows of {ck} periods"
-            print(f"| {label} | {out[0]} | {out[1]} | {out[2]} |")
+        print(f"| {label} | {1e3 * f:.2f} | {1e3 * fb:.2f} | {qpth_fb / fb:.1f} | {err:.1e} |")
 
 
 if __name__ == "__main__":

@@ -200,6 +200,8 @@ _COLUMNS = [
     ("bridge-corrected rate", lambda m: f"{m['bridge_corrected_violation_rate']:.2e}"),
     ("goal reached (95 % CI)", lambda m: f"{m['goal_reached']['count']}/{m['trajectories']} "
      f"({_ci(m['goal_reached'])})"),
+    ("at the goal at T (95 % CI)", lambda m: f"{m['at_goal_at_T']['count']}/{m['trajectories']} "
+     f"({_ci(m['at_goal_at_T'])})" if "at_goal_at_T" in m else "—"),
     ("time to goal (s)", lambda m: _num(m["time_to_goal"]["mean"], ".2f")),
     ("final distance", lambda m: f"{m['final_distance']['mean']:.3f} ± {m['final_distance']['std']:.3f}"),
     ("min h (worst)", lambda m: ", ".join(f"{v:.3g}" for v in m.get("min_h", {}).get("worst", [])) or "—"),

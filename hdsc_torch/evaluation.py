@@ -67,11 +67,12 @@ def closed_loop_metrics(rollout: Rollout, goal: Goal | None = None) -> dict[str,
     """Safety and task figures of a rollout, side by side (plain data, JSON-ready).
 
     Per trajectory (N of them): violation (some h_j ≤ 0 at a period end), divergence, the Brownian-bridge
-    crossing probability, goal reached (at some period end, `Goal.reached`), the first time it is reached,
-    the final distance, ∫‖u‖² dt and min over time of each h_j. Rates of events over trajectories come
-    with 95 % Clopper–Pearson intervals. Per period, over the periods a trajectory is still running: the
-    rates of recovery, infeasible, certified and off-Lyapunov-domain steps (when the controller returned
-    `SafetyResult`s).
+    crossing probability, goal reached (at some period end, `Goal.reached`), at the goal at T (inside the
+    goal region at the last period end, and not violated: arrived and stayed), the first time it is
+    reached, the final distance, ∫‖u‖² dt and min over time of each h_j. Rates of events over
+    trajectories come with 95 % Clopper–Pearson intervals. Per period, over the periods a trajectory is
+    still running: the rates of recovery, infeasible, certified and off-Lyapunov-domain steps (when the
+    controller returned `SafetyResult`s).
     """
     N = rollout.x.shape[1]
     if N < 1:
@@ -84,7 +85,9 @@ def closed_loop_metrics(rollout: Rollout, goal: Goal | None = None) -> dict[str,
         "T": float(rollout.t[-1]),
         "integrator": {"method": rollout.integrator.method, "substeps": rollout.integrator.substeps},
         "violations": rate(violations, N),
-        "bridge_corrected_violation_rate": float(rollout.bridge_probability.mean()),
+        "bridge_corrected_violation_rate": (
+            None if rollout.bridge_probability is None else float(rollout.bridge_probability.mean())
+        ),
         "diverged": int(rollout.diverged.sum()),
     }
     if rollout.h.shape[2]:
@@ -97,6 +100,8 @@ def closed_loop_metrics(rollout: Rollout, goal: Goal | None = None) -> dict[str,
         times = rollout.t[first[ever]]
         final = goal.distance(rollout.x[-1])
         metrics["goal_reached"] = rate(int(ever.sum()), N)
+        # arrived and stayed: inside the goal region at the horizon T (a collided trajectory never counts)
+        metrics["at_goal_at_T"] = rate(int((reached[-1] & ~rollout.violated).sum()), N)
         metrics["time_to_goal"] = _stats(times)
         metrics["final_distance"] = _stats(final)
         metrics["reached_and_safe"] = rate(int((ever & ~rollout.violated).sum()), N)

@@ -23,6 +23,7 @@ import math
 import os
 import re
 import time
+import warnings
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -37,7 +38,7 @@ from hdsc_torch.controllers import build_controller
 from hdsc_torch.evaluation import closed_loop_metrics
 from hdsc_torch.integrators import Integrator
 from hdsc_torch.layer import SafetyLayer, SafetyResult
-from hdsc_torch.sim import Rollout, Trajectory, rollout, simulate
+from hdsc_torch.sim import Backprop, Controller, Rollout, simulate
 from hdsc_torch.task import Goal
 
 #: the `model:` arguments of `hdsc_torch.training.SafetyLearner` that only training uses
@@ -131,6 +132,8 @@ class Experiment(nn.Module):
         nominal: a fixed nominal controller giving u_ref (`{class, kwargs}`, `hdsc_torch.controllers`).
         policy: `{hidden: [sizes]}`: a policy network giving u_ref, or None.
         seed: the seed of the episodes.
+        compile: run each closed-loop period as one compiled program (`hdsc_torch.sim`, compiled periods),
+            where the layer can be traced (`SafetyLayer.prepare_traced`); otherwise, and with False, eager.
     """
 
     def __init__(
@@ -145,8 +148,12 @@ class Experiment(nn.Module):
         nominal: dict[str, Any] | None = None,
         policy: dict[str, Any] | None = None,
         seed: int = 0,
+        compile: bool = False,
     ):
         super().__init__()
+        if not isinstance(compile, bool):
+            raise ValueError(f"model.compile must be true or false, got {compile!r}")
+        self.compile = compile
         self.layer = layer if isinstance(layer, SafetyLayer) else SafetyLayer.from_config(layer)
         system = self.layer.system
         self.goal = Goal.from_config(task)
@@ -174,6 +181,7 @@ class Experiment(nn.Module):
                 system.state_dim, self.layer.u_lo, self.layer.u_hi, policy.get("hidden", (64, 64))
             )
         self.seed = check_count("seed", seed, minimum=0)
+        self._warned_eager = False
         try:
             self.layer.check_domain(self.x0[None])
         except ValueError as err:
@@ -214,8 +222,28 @@ class Experiment(nn.Module):
         """The layer's answer at states x with this experiment's u_ref."""
         return self.layer.solve(x, self.reference(x))
 
+    def solve_traced(self, x: torch.Tensor) -> SafetyResult:
+        """`solve` as a traceable program (`SafetyLayer.solve_traced`), for a compiled period."""
+        return self.layer.solve_traced(x, self.reference(x))
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.solve(x).u
+
+    def controller(self, x0: torch.Tensor) -> tuple[Controller, bool]:
+        """The closed loop's controller and whether its periods are compiled: `solve_traced` when `compile`
+        is on and the layer can be traced at `x0` (else `solve`, with a warning naming why not)."""
+        if not self.compile:
+            return self.solve, False
+        if self.layer.prepare_traced(x0.detach()):
+            return self.solve_traced, True
+        if not self._warned_eager:
+            self._warned_eager = True
+            warnings.warn(
+                "model.compile: this layer cannot be traced (a tower falls back to the reference engine, or "
+                "the layer is strict or uses the qpth backend); its periods run eagerly",
+                stacklevel=2,
+            )
+        return self.solve, False
 
     def episodes(self, ids: torch.Tensor, spread: bool) -> tuple[torch.Tensor, torch.Tensor]:
         """Initial states (B, n) and Brownian increments (S, B, substeps, w) of the episodes `ids`.
@@ -238,12 +266,23 @@ class Experiment(nn.Module):
             starts_t = torch.where(inside[:, None], starts_t, self.x0)
         return starts_t, torch.stack(noises, dim=1).to(device)
 
-    def rollout(self, x0: torch.Tensor, noise: torch.Tensor, **options: Any) -> Trajectory:
-        """The differentiable closed-loop rollout from `x0` driven by `noise` (`hdsc_torch.sim.rollout`;
-        `options`: checkpoint_every, truncate_every, state_grad_clip)."""
+    def rollout(self, x0: torch.Tensor, noise: torch.Tensor, gradients: Backprop | None = None) -> Rollout:
+        """The differentiable closed-loop rollout from `x0` driven by `noise` (`hdsc_torch.sim.simulate` with
+        `gradients`, default `Backprop()`: the whole graph, exact gradients)."""
         barriers = [t.function for t in self.layer.barriers]
-        return rollout(
-            self.layer.system, self.solve, x0, self.dt, noise, barriers, integrator=self.integrator, **options
+        controller, compiled = self.controller(x0)
+        return simulate(
+            self.layer.system,
+            controller,
+            x0,
+            noise.shape[0] * self.dt,
+            self.dt,
+            barriers,
+            integrator=self.integrator,
+            noise=noise,
+            gradients=Backprop() if gradients is None else gradients,
+            compile=compiled,
+            progress=False,
         )
 
     def evaluate(
@@ -259,15 +298,17 @@ class Experiment(nn.Module):
         a controller without barrier rows (CLF only) is measured against the safe sets of another."""
         x0, noise = self.episodes(ids, spread=False)
         barriers = [t.function for t in self.layer.barriers] if monitor is None else list(monitor)
+        controller, compiled = self.controller(x0)
         return simulate(
             self.layer.system,
-            self.solve,
+            controller,
             x0,
             self.T,
             self.dt,
             barriers,
             integrator=self.integrator,
             noise=noise,
+            compile=compiled,
             progress=progress,
         )
 
@@ -294,19 +335,27 @@ class Experiment(nn.Module):
 def merge_rollouts(rollouts: list[Rollout]) -> Rollout:
     """Concatenate rollouts of the same horizon along the batch."""
     r0 = rollouts[0]
+
+    def cat(name: str, dim: int) -> torch.Tensor | None:
+        if getattr(r0, name) is None:
+            return None
+        return torch.cat([getattr(r, name) for r in rollouts], dim)
+
     return Rollout(
         t=r0.t,
-        x=torch.cat([r.x for r in rollouts], 1),
-        u=torch.cat([r.u for r in rollouts], 1),
-        h=torch.cat([r.h for r in rollouts], 1),
-        alive=torch.cat([r.alive for r in rollouts], 1),
-        violated=torch.cat([r.violated for r in rollouts]),
-        diverged=torch.cat([r.diverged for r in rollouts]),
-        bridge_probability=torch.cat([r.bridge_probability for r in rollouts]),
+        x=cat("x", 1),
+        u=cat("u", 1),
+        h=cat("h", 1),
+        alive=cat("alive", 1),
+        violated=cat("violated", 0),
+        diverged=cat("diverged", 0),
         dt=r0.dt,
         integrator=r0.integrator,
         flags={k: torch.cat([r.flags[k] for r in rollouts], 1) for k in r0.flags},
-        delta=torch.cat([r.delta for r in rollouts], 1) if r0.delta is not None else None,
+        delta=cat("delta", 1),
+        elastic=cat("elastic", 1),
+        margin=cat("margin", 1),
+        bridge_probability=cat("bridge_probability", 0),
     )
 
 
@@ -350,6 +399,8 @@ def summary(metrics: dict[str, Any]) -> str:
         t, d = metrics["time_to_goal"], metrics["final_distance"]
         t_text = "—" if t["mean"] is None else f"{t['mean']:.2f} s (median {t['median']:.2f} s)"
         lines.append(f"  goal reached   {pct(metrics['goal_reached'])}; time to goal {t_text}")
+        if "at_goal_at_T" in metrics:
+            lines.append(f"  at goal at T   {pct(metrics['at_goal_at_T'])}")
         lines.append(f"  final distance {d['mean']:.3f} ± {d['std']:.3f}")
     if "step_rates" in metrics:
         r = {k: 100 * v for k, v in metrics["step_rates"].items()}

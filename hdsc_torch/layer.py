@@ -52,6 +52,8 @@ from torch import nn
 from hdsc_torch import qp
 from hdsc_torch._config import check_keys, check_option
 from hdsc_torch._io import write_atomic
+from hdsc_torch.qp import _common as qp_common
+from hdsc_torch.qp import _exact as qp_exact
 from hdsc_torch.systems.base import ControlAffineSDE, build_system
 from hdsc_torch.towers import BarrierTower, HOCBFTower, LyapunovTower, build_tower
 
@@ -230,6 +232,8 @@ class SafetyLayer(nn.Module):
         self.elastic_weight = float(elastic_weight)
         self.lyapunov_fallback = lyapunov_fallback
         self.recovery_step = float(recovery_step)
+        #: (soft, device) → the fixed active-set table of `solve_traced` (`prepare_traced`)
+        self._tables: dict[tuple[bool, str], Any] = {}
 
     # -- the control --------------------------------------------------------------------------------
     def forward(self, x: torch.Tensor, u_ref: torch.Tensor | None = None) -> torch.Tensor:
@@ -243,13 +247,56 @@ class SafetyLayer(nn.Module):
         """
         out_dtype = x.dtype if u_ref is None else u_ref.dtype
         u_ref = self._check_inputs(x, u_ref)
-        rows = self._rows(x)
+        return self._solve(x, u_ref, out_dtype, traced=False)
+
+    def prepare_traced(self, x: torch.Tensor) -> bool:
+        """Get ready for `solve_traced` at the checked states `x` (host-side: the towers' set-up, the fixed
+        active-set tables of both QPs on x's device) and say whether it can run: every tower is derived by
+        the fast engine and the mode is elastic (a strict layer raises, which no compiled program can)."""
+        if self.mode != "elastic" or self.backend != "exact":
+            return False
+        towers = [*self.barriers, *([] if self.lyapunov is None else [self.lyapunov])]
+        if not all(t.traceable(x) for t in towers):
+            return False
+        self._Q_inv = torch.linalg.inv(self.Q).to(x.device)  # Q is a buffer: data, never learned
+        for soft in (False, True):
+            key = (soft, str(x.device))
+            if key not in self._tables:
+                n, support, pairs = self._structure(soft)
+                sets = qp_exact.candidate_sets(support, pairs, n)
+                self._tables[key] = qp_exact.fixed_table(sets, len(support), n, x.device)
+        return True
+
+    def solve_traced(self, x: torch.Tensor, u_ref: torch.Tensor | None = None) -> SafetyResult:
+        """`solve` as straight-line tensor code for fixed shapes, so that `torch.compile` can fuse a whole
+        closed-loop period (`hdsc_torch.sim`): no input check, no gathering of samples, no host
+        synchronisation in Python, no Python branch on data.
+
+        The same answer as `solve` (the tests hold them to 1e−12). The active set is picked from a
+        candidate list fixed by the rows' structure (`_structure`) rather than read from the data. The two
+        rare paths are `torch.cond`s: the QP's full test of every candidate
+        (`hdsc_torch.qp._exact.solve_fixed`), and, where some sample's hard QP is infeasible, the elastic
+        problem, solved for the whole batch and kept where it is needed (`solve` re-solves those samples
+        only). `x` must be finite (B, n) and `prepare_traced(x)` must have returned True.
+        """
+        out_dtype = x.dtype if u_ref is None else u_ref.dtype
+        u_ref = (
+            x.new_zeros(x.shape[0], self.system.control_dim, dtype=torch.float64) if u_ref is None else u_ref
+        )
+        return self._solve(x, u_ref.to(torch.float64), out_dtype, traced=True)
+
+    def _solve(
+        self, x: torch.Tensor, u_ref: torch.Tensor, out_dtype: torch.dtype, traced: bool
+    ) -> SafetyResult:
+        rows = self._rows(x, traced)
         recovery = ~rows.in_domain.all(dim=1)
         target = self._target(rows, recovery, u_ref)
         lyapunov_on = rows.lyapunov_in_domain & ~recovery
-        u, delta, feasible = self._solve_qp(rows, lyapunov_on, target, soft=False)
-        bad = ~feasible
-        if bool(bad.any()):
+        u, delta, feasible = self._solve_qp(rows, lyapunov_on, target, soft=False, traced=traced)
+        if traced:
+            u, delta = self._elastic_where_infeasible(rows, lyapunov_on, target, u, delta, feasible)
+        elif bool((~feasible).any()):
+            bad = ~feasible
             idx = torch.nonzero(bad).flatten()
             if self.mode == "strict":
                 raise InfeasibleQPError(idx.tolist(), x.shape[0])
@@ -278,6 +325,33 @@ class SafetyLayer(nn.Module):
             c=rows.c,
             e=rows.e,
         )
+
+    def _elastic_where_infeasible(
+        self,
+        rows: _Rows,
+        lyapunov_on: torch.Tensor,
+        target: torch.Tensor,
+        u: torch.Tensor,
+        delta: torch.Tensor,
+        feasible: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """`solve_traced`'s elastic path: where some sample is infeasible, the elastic problem of the whole
+        batch, kept in those samples; a `torch.cond`, so that a compiled period stays one program."""
+        lyap = () if rows.c is None else (rows.c, rows.e)
+
+        def keep(a, b, in_domain, margin, lyapunov_in_domain, lyapunov_on, target, u, delta, feasible, *lyap):
+            return u.clone(), delta.clone()
+
+        def elastic(
+            a, b, in_domain, margin, lyapunov_in_domain, lyapunov_on, target, u, delta, feasible, *lyap
+        ):
+            c, e = lyap if lyap else (None, None)
+            soft_rows = _Rows(a, b, in_domain, margin, c, e, lyapunov_in_domain)
+            u_el, delta_el, _ = self._solve_qp(soft_rows, lyapunov_on, target, soft=True, traced=True)
+            return torch.where(feasible[:, None], u, self._clip(u_el)), torch.where(feasible, delta, delta_el)
+
+        operands = (rows.a, rows.b, rows.in_domain, rows.margin, rows.lyapunov_in_domain, lyapunov_on, target)
+        return torch.cond(feasible.all(), keep, elastic, (*operands, u, delta, feasible, *lyap))
 
     def check_domain(self, x: torch.Tensor) -> None:
         """Raise ValueError unless every state of `x` lies in every tower's domain (naming tower and level).
@@ -334,12 +408,12 @@ class SafetyLayer(nn.Module):
         return u_ref.to(torch.float64)
 
     # -- rows, domains and the target -----------------------------------------------------------------
-    def _rows(self, x: torch.Tensor) -> _Rows:
+    def _rows(self, x: torch.Tensor, traced: bool = False) -> _Rows:
         """Every tower's top row at the checked states `x`, and where each tower is in its domain."""
         B, m, f64 = x.shape[0], self.system.control_dim, torch.float64
         a_rows, b_rows, masks, margins = [], [], [], []
         for tower in self.barriers:
-            ev = tower.evaluate_checked(x)
+            ev = tower.evaluate_traced(x) if traced else tower.evaluate_checked(x)
             a, b = ev.a.to(f64), ev.b.to(f64)
             masks.append(_in_domain(ev.levels, a, b))
             margins.append(ev.levels.min(dim=1).values.to(f64))
@@ -348,7 +422,7 @@ class SafetyLayer(nn.Module):
         c = e = None
         lyapunov_in_domain = torch.ones(B, dtype=torch.bool, device=x.device)
         if self.lyapunov is not None:
-            ev = self.lyapunov.evaluate_checked(x)
+            ev = self.lyapunov.evaluate_traced(x) if traced else self.lyapunov.evaluate_checked(x)
             c, e = ev.a.to(f64), ev.b.to(f64)
             lyapunov_in_domain = _in_domain(ev.levels, c, e)
         if not a_rows:
@@ -391,8 +465,24 @@ class SafetyLayer(nn.Module):
         return torch.maximum(torch.minimum(u, self.u_hi.to(u.dtype)), self.u_lo.to(u.dtype))
 
     # -- the QP ---------------------------------------------------------------------------------------
+    def _structure(self, soft: bool) -> tuple[int, list[int], list[tuple[int, int]]]:
+        """The structure of the QP `_solve_qp` assembles, known without data: the number of variables, each
+        row's column support (a bit mask) and the pairs of box rows that cannot be active together. Rows:
+        the K barrier rows (u, and its own slack s_k when `soft`), the Lyapunov row (u and δ), u ≤ u_hi,
+        −u ≤ −u_lo (one column each; an infinite bound is the zero row, never active)."""
+        K, m = len(self.barriers), self.system.control_dim
+        L = int(self.lyapunov is not None)
+        n = m + L + (K if soft else 0)
+        u_cols = (1 << m) - 1
+        support = [u_cols | ((1 << (m + L + k)) if soft else 0) for k in range(K)]
+        support += [u_cols | (1 << m)] * L
+        for bound in (self.u_hi, self.u_lo):
+            support += [(1 << i) if math.isfinite(float(bound[i])) else 0 for i in range(m)]
+        pairs = [(K + L + i, K + L + m + i) for i in range(m)]
+        return n, support, pairs
+
     def _solve_qp(
-        self, rows: _Rows, lyapunov_on: torch.Tensor, target: torch.Tensor, soft: bool
+        self, rows: _Rows, lyapunov_on: torch.Tensor, target: torch.Tensor, soft: bool, traced: bool = False
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Assemble `min ½zᵀHz + qᵀz s.t. Gz ≤ h` with z = (u, [δ], [s_1 … s_K]) and solve it.
 
@@ -416,17 +506,35 @@ class SafetyLayer(nn.Module):
             G_rows.append(G_l)
             h_rows.append(h_l)
             H = H.expand(B, n, n).clone()
-            H[:, m, m] = (self.p * delta_scale**2).clamp_max(_MAX_WEIGHT_RATIO * self._q_max())
+            H[:, m, m] = torch.minimum(self.p * delta_scale**2, _MAX_WEIGHT_RATIO * self._q_max())
         G_box, h_box = self._box_rows(B, n, target.device)
-        sol = qp.solve(
-            H, q, torch.cat([*G_rows, G_box], 1), torch.cat([*h_rows, h_box], 1), backend=self.backend
-        )
+        G, h = torch.cat([*G_rows, G_box], 1), torch.cat([*h_rows, h_box], 1)
+        if traced:
+            table = self._tables[(soft, str(target.device))]
+            H = H.expand(B, n, n)
+            H_inv = self._objective_inverse(H, n_slack)
+            sol = qp_exact.solve_fixed(qp_common.Problem(H, q, G, h), table, H_inv, nested=soft)
+        else:
+            sol = qp.solve(H, q, G, h, backend=self.backend)
         z = sol.z
         delta = z[:, m] * delta_scale if has_lyapunov else z.new_zeros(B)
         return z[:, :m], delta, sol.feasible
 
-    def _q_max(self) -> float:
-        return float(torch.diagonal(self.Q).max())
+    def _objective_inverse(self, H: torch.Tensor, n_slack: int) -> torch.Tensor:
+        """H⁻¹ (B, n, n) of the block-diagonal objective of `_objective` (Q, then p s² for δ̂, then ρ I for
+        the slacks), from Q⁻¹ (`prepare_traced`) and reciprocals: no factorisation in a compiled period."""
+        B, n, _ = H.shape
+        m = self.system.control_dim
+        inv = torch.zeros(B, n, n, dtype=H.dtype, device=H.device)
+        inv[:, :m, :m] = self._Q_inv.to(H.dtype)
+        diag = torch.diagonal(H, dim1=-2, dim2=-1)[:, m:]  # δ̂ and slack weights, (B, n − m)
+        idx = torch.arange(m, n, device=H.device)
+        inv[:, idx, idx] = 1.0 / diag
+        return inv
+
+    def _q_max(self) -> torch.Tensor:
+        """The largest entry of Q's diagonal, a 0-d tensor (no host synchronisation)."""
+        return torch.diagonal(self.Q).max()
 
     def _objective(self, target: torch.Tensor, n: int, n_slack: int) -> tuple[torch.Tensor, torch.Tensor]:
         """H (n, n) and q (B, n) of ½(u − target)ᵀQ(u − target) [+ ½ p δ², set with the Lyapunov row]
@@ -436,7 +544,9 @@ class SafetyLayer(nn.Module):
         H[:m, :m] = self.Q.to(target.dtype)
         if n_slack:
             H[n - n_slack :, n - n_slack :] = (
-                self.elastic_weight * self._q_max() * torch.eye(n_slack, dtype=H.dtype)
+                self.elastic_weight
+                * self._q_max().to(H.dtype)
+                * torch.eye(n_slack, dtype=H.dtype, device=H.device)
             )
         q = torch.cat([-(target @ self.Q.to(target.dtype)), target.new_zeros(B, n - m)], dim=1)
         return H, q

@@ -5,11 +5,27 @@ For k = 0 … S − 1, with Δt the control period:
     u_k = π(x_k)                                   (a tensor, or a `SafetyResult` and its flags)
     x_{k+1} = Integrator.step(x_k, u_k, Δt, ΔW_k)   (sub-stepped within the period, `hdsc_torch.integrators`)
 
+One loop, `simulate`, runs every closed loop of the package, evaluation and training alike, and one
+recorder keeps what it produces, a `Rollout`. How gradients flow through it is a strategy passed to it (as
+diffrax passes `adjoint=`): `gradients=None` records no graph; `Backprop(...)` keeps the whole graph, or
+checkpointed windows, or truncated windows, with an optional per-state gradient clip.
+
 A trajectory whose state reaches h_j(x) ≤ 0 for a barrier h_j has violated safety: it is frozen there and
 counted. A trajectory whose state stops being finite has diverged: it is frozen at its last finite state
 and counted (a diverging integration is reported, never raised mid-batch). The controller runs on the whole
 batch every period, frozen trajectories included (no host synchronisation to compact the batch); their
 controls are recorded as 0.
+
+**Compiled periods.** With `compile=True` one period — the controller (towers → rows → QP), the control
+mask and the integrator — runs as a program compiled by `torch.compile` for the batch's shape, forward and
+backward. Its controller must be traceable (`SafetyLayer.solve_traced`: the active sets come from a
+candidate list fixed by the rows' structure, and nothing waits on the host). The eager path stays the
+reference; the tests hold the two to 1e−12 in states and gradients. What is rare in a closed loop — some
+sample's active-set candidate fails to verify (the QP's full test, `hdsc_torch.qp._exact.solve_fixed`),
+some sample's hard QP is infeasible (the elastic re-solve, `SafetyLayer.solve_traced`) — is a `torch.cond`
+in the same program: no Python branch on data, and the program is compiled whole (`fullgraph`).
+Compilation is paid once per batch shape and gradient mode; inductor keeps its result in its on-disk
+cache, which later processes reuse (`benchmarks/rollout.py` prints the compile time next to each figure).
 
 Euler-type schemes miss crossings between period ends. For each period with h_k, h_{k+1} > 0 the
 Brownian-bridge estimate of the probability that h crossed zero in between is
@@ -19,6 +35,7 @@ combines them into a per-trajectory crossing probability (`docs/theory.md` §8).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
@@ -35,12 +52,53 @@ Controller = Callable[[torch.Tensor], "torch.Tensor | SafetyResult"]
 #: the per-period flags recorded from a controller that returns a `SafetyResult`
 FLAGS = ("certified", "recovery", "feasible", "lyapunov_in_domain")
 
-__all__ = ["FLAGS", "Controller", "Rollout", "Trajectory", "rollout", "simulate"]
+__all__ = ["FLAGS", "Backprop", "Controller", "Rollout", "simulate"]
+
+
+@dataclass(frozen=True)
+class Backprop:
+    """Gradients through the closed loop: pathwise, with the Brownian increments fixed, from every output
+    to x0, to the controller's parameters and through the integrator. Without options the whole graph is
+    kept and the gradients are exact.
+
+    Attributes:
+        checkpoint_every: W: the periods run in windows of W under activation checkpointing
+            (`torch.utils.checkpoint`, non-reentrant): only the states at window boundaries and one window's
+            graph are held, and the backward pass recomputes each window from its saved start with the
+            same, pre-drawn increments — exact full-horizon gradients at a fraction of the memory. The
+            controller must be deterministic (the towers and the exact QP are).
+        truncate_every: W: the state is detached every W periods, so that a gradient reaches back at most
+            W periods (truncated backpropagation through time). Through a long closed loop the exact
+            sensitivity of late states to early ones can grow without bound (measured on the three-obstacle
+            car: gradient norms of 1e4 … 1e11 once cars pass close to the goal, where the Lyapunov row's
+            reciprocal 1/χ is large); truncation trades that exactness for a usable signal. The gains still
+            receive the gradient of every period's control.
+        state_grad_clip: c: the gradient flowing back into each state x_k is clipped, per trajectory, to
+            norm c — the explosion is bounded while the long-horizon direction of the sensitivity is kept.
+            On the three-obstacle car the exact gradient norm reached 1e4 … 1e11 and training from d = 0
+            ended with 0/1000 goals; with c = 0.1 the norm stayed below 2 and 200/200 held-out cars reached
+            the goal (truncation to 25 or 100 periods: 1 and 6 of 200).
+    """
+
+    checkpoint_every: int | None = None
+    truncate_every: int | None = None
+    state_grad_clip: float | None = None
+
+    def __post_init__(self) -> None:
+        for name in ("checkpoint_every", "truncate_every"):
+            v = getattr(self, name)
+            if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 1):
+                raise ValueError(f"{name} must be an int >= 1 or None, got {v!r}")
+        c = self.state_grad_clip
+        if c is not None and (
+            isinstance(c, bool) or not isinstance(c, float | int) or not (math.isfinite(c) and c > 0)
+        ):
+            raise ValueError(f"state_grad_clip must be a finite float > 0 or None, got {c!r}")
 
 
 @dataclass
 class Rollout:
-    """A batch of B closed-loop trajectories of S control periods, K barriers.
+    """A batch of B closed-loop trajectories of S control periods, K barriers (`simulate`).
 
     Attributes:
         t: (S + 1,) times.  x: (S + 1, B, n) states.  u: (S, B, m) controls (0 once frozen).
@@ -49,11 +107,20 @@ class Rollout:
             diverged at its start): the periods that count in per-step rates.
         violated: (B,) True where some h_j(x_k) ≤ 0 at a period end.
         diverged: (B,) True where the integration stopped being finite.
-        bridge_probability: (B,) probability that the trajectory crossed some h_j = 0 between period ends
-            or at one (1 for violated trajectories), from the Brownian-bridge correction.
-        flags: `FLAGS` name → (S, B) bool, when the controller returned `SafetyResult`s; else empty.
-        delta: (S, B) the Lyapunov slack, when the controller returned `SafetyResult`s; else None.
         dt: the control period.  integrator: the scheme used.
+        flags: `FLAGS` name → (S, B) bool (masked by `alive`), when the controller returned `SafetyResult`s;
+            else empty.
+        delta: (S, B) the Lyapunov slack (0 once frozen), with `SafetyResult`s; else None.
+        elastic: (S, B, K) max(0, −(a_k + b_kᵀu)) / ‖(a_k, b_k)‖, the normalised violation of each
+            in-domain hard row (non-zero only where the QP was infeasible; 0 once frozen), with
+            `SafetyResult`s; else None.
+        margin: (S, B, K) min_i ψ_i of each barrier tower (`SafetyResult.barrier_margin`), with
+            `SafetyResult`s; else None.
+        bridge_probability: (B,) probability that the trajectory crossed some h_j = 0 between period ends
+            or at one (1 for violated trajectories), from the Brownian-bridge correction; None for a rollout
+            with gradients (`Backprop`), which does not compute it.
+
+    With `Backprop` every tensor is differentiable (flags and masks aside).
     """
 
     t: torch.Tensor
@@ -63,14 +130,15 @@ class Rollout:
     alive: torch.Tensor
     violated: torch.Tensor
     diverged: torch.Tensor
-    bridge_probability: torch.Tensor
     dt: float
     integrator: Integrator
     flags: dict[str, torch.Tensor] = field(default_factory=dict)
     delta: torch.Tensor | None = None
+    elastic: torch.Tensor | None = None
+    margin: torch.Tensor | None = None
+    bridge_probability: torch.Tensor | None = None
 
 
-@torch.no_grad()
 def simulate(
     system: ControlAffineSDE,
     controller: Controller,
@@ -82,176 +150,161 @@ def simulate(
     *,
     integrator: Integrator | None = None,
     noise: torch.Tensor | None = None,
+    gradients: Backprop | None = None,
+    compile: bool = False,
     progress: bool | None = None,
 ) -> Rollout:
-    """Roll out `controller` from `x0` (B, n) for `T` seconds with control period `dt` (no gradients).
+    """Roll `controller` out from `x0` (B, n) for `T` seconds with control period `dt`.
 
     Args:
         system: the SDE.
-        controller: maps states (B, n) to controls (B, m), or to a `SafetyResult` (a `SafetyLayer.solve`),
-            whose flags are then recorded. It runs with autograd enabled (the towers need it).
+        controller: maps states (B, n) to controls (B, m), or to a `SafetyResult` (`SafetyLayer.solve`),
+            whose flags are then recorded. Without gradients it still runs with autograd enabled (the
+            reference tower engine needs it); with `compile=True` it must be traceable
+            (`SafetyLayer.solve_traced`, after `SafetyLayer.prepare_traced`).
         x0: (B, n) initial states.
         T, dt: horizon and control period (s); S = round(T / dt) periods.
         barriers: functions h_j (B, n) → (B,) whose sign defines safety (h_j > 0 is safe).
-        generator: the source of the Brownian increments, drawn period by period (a seed reproduces the
-            rollout exactly).
+        generator: the source of the Brownian increments (a seed reproduces the rollout exactly): drawn
+            period by period without gradients, up front with them.
         integrator: the scheme; default `Integrator.for_system(system, dt)`.
         noise: the increments drawn beforehand, (S, B, substeps, w), instead of `generator` (per-episode
             noise, as training draws it).
+        gradients: None (no graph: evaluation) or a `Backprop` strategy (training).
+        compile: run each period as one compiled program (module docstring); the eager path is the
+            reference.
         progress: a progress bar (tqdm, on standard error): None shows one for rollouts that take longer
             than 2 s when standard error is a terminal; True / False force it on / off.
     """
-    if not (isinstance(T, float | int) and T > 0):
-        raise ValueError(f"T must be a float > 0, got {T!r}")
-    integrator, steps = _check_rollout(system, x0, round(T / dt) if dt > 0 else 0, dt, integrator, noise)
+    if isinstance(T, bool) or not isinstance(T, float | int) or not (math.isfinite(T) and T > 0):
+        raise ValueError(f"T must be a float > 0 (finite), got {T!r}")
+    if gradients is not None and not isinstance(gradients, Backprop):
+        raise ValueError(f"gradients must be None or a Backprop, got {type(gradients).__name__}")
+    steps = round(T / dt) if isinstance(dt, float | int) and dt > 0 else 0
+    integrator = _check_rollout(system, x0, steps, dt, integrator, noise)
     B = x0.shape[0]
-    x = x0.clone()
-    record = _Record(x, _barrier_values(barriers, x), system.control_dim)
-    bar = tqdm(range(steps), desc="rollout", unit="step", delay=2.0, leave=False, disable=_disable(progress))
-    for k in bar:
-        dW = (
-            integrator.noise(B, system, dt, generator, dtype=x.dtype, device=x.device)
-            if noise is None
-            else noise[k]
-        )
-        with torch.enable_grad():
-            out, u, x_next, finite = _period(controller, system, integrator, dt, x, record.alive, dW)
-        u, x_next = u.detach(), x_next.detach()
-        if isinstance(out, SafetyResult):
-            out = _detached(out)
-        h_next = _barrier_values(barriers, x_next)
-        crossing = _bridge_probability(barriers, system, x, record.h[-1], h_next, dt) if barriers else None
-        record.period(out, u, x_next, h_next, finite, crossing)
-        x = x_next
+    if gradients is not None and noise is None:  # a recomputed window must see the same increments
+        noise = integrator.noise(B, system, dt, generator, dtype=x0.dtype, device=x0.device, periods=steps)
+    barriers = tuple(barriers)
+    period = _compiled_period() if compile else _period
+    h0 = _barrier_values(barriers, x0)
+    record = _Record(x0, h0, system.control_dim)
+    x, alive = (x0, record.alive) if gradients is not None else (x0.detach(), record.alive)
+    options = gradients or Backprop()
+    window = min(w for w in (options.checkpoint_every, options.truncate_every, steps) if w) if steps else 1
+    bar = tqdm(total=steps, desc="rollout", unit="step", delay=2.0, leave=False, disable=_disable(progress))
+    for k0 in range(0, steps, window):
+        if options.truncate_every and k0 and k0 % options.truncate_every == 0:
+            x = x.detach()
+        if compile and gradients is not None and not x.requires_grad:
+            # a state that requires grad, as every later one does: one compiled program, not two
+            x = x.detach().requires_grad_(True)
+        count = min(window, steps - k0)
+        if noise is not None:
+            dW = noise[k0 : k0 + count]
+        else:
+            dW = [
+                integrator.noise(B, system, dt, generator, dtype=x.dtype, device=x.device)
+                for _ in range(count)
+            ]
+        args = (period, controller, system, integrator, dt, barriers, x, alive, dW)
+        if gradients is None:
+            with torch.no_grad():
+                out = _window(*args, bridge=bool(barriers), compiled=compile, bar=bar)
+        elif gradients.checkpoint_every:
+            out = checkpoint(_window, *args, options.state_grad_clip, use_reentrant=False)
+        else:
+            out = _window(*args, options.state_grad_clip)
+        x, alive = out["x"][-1], out["alive_next"]
+        record.append(out)
     bar.close()
-    return record.rollout(dt, integrator)
+    return record.rollout(dt, integrator, bridge=gradients is None)
 
 
-def _period(controller, system, integrator, dt, x, alive, dW):
-    """One control period of every trajectory: the control at x, the state after the period (frozen where
-    not alive or not finite). Returns `(controller output, u, x_next, finite)`; differentiable."""
-    out = controller(x)
-    u = out.u if isinstance(out, SafetyResult) else out
+def _period(controller, system, integrator, dt, x, alive, dW) -> dict[str, torch.Tensor]:
+    """One control period of every trajectory (differentiable): the control at x and the state after the
+    period (frozen where not alive or not finite), with the controller's flags and rows when it returns
+    a `SafetyResult`. Only tensors in and out, so that `torch.compile` can take it whole."""
+    res = controller(x)
+    u = res.u if isinstance(res, SafetyResult) else res
     u = torch.where(alive[:, None], u.to(x.dtype), torch.zeros((), dtype=x.dtype, device=x.device))
     x_next = integrator.step(system, x, u, dt, dW)
     finite = torch.isfinite(x_next).all(dim=1)
-    x_next = torch.where((alive & finite)[:, None], x_next, x)
-    return out, u, x_next, finite
-
-
-def _detached(out: SafetyResult) -> SafetyResult:
-    return SafetyResult(**{k: v.detach() if isinstance(v, torch.Tensor) else v for k, v in vars(out).items()})
-
-
-def _check_rollout(system, x0, steps, dt, integrator, noise) -> tuple[Integrator, int]:
-    system.check_state(x0, "x0")
-    if not (isinstance(dt, float | int) and dt > 0):
-        raise ValueError(f"dt must be a float > 0, got {dt!r}")
-    integrator = Integrator.for_system(system, dt) if integrator is None else integrator
-    shape = (steps, x0.shape[0], integrator.substeps, system.noise_dim)
-    if noise is not None and tuple(noise.shape) != shape:
-        raise ValueError(f"noise must have shape {shape} (periods, B, substeps, w), got {tuple(noise.shape)}")
-    return integrator, steps
-
-
-@dataclass
-class Trajectory:
-    """A differentiable batch of B closed-loop trajectories of S periods, K barriers (`rollout`).
-
-    Attributes:
-        x: (S + 1, B, n) states.  u: (S, B, m) controls (0 once frozen).  h: (S + 1, B, K) barrier values.
-        alive: (S, B) the trajectory was running at the start of period k.
-        delta: (S, B) the Lyapunov slack.
-        elastic: (S, B, K) max(0, −(a_k + b_kᵀu)) / ‖(a_k, b_k)‖, the normalised violation of each in-domain
-            hard row (non-zero only where the QP was infeasible).
-        margin: (S, B, K) min_i ψ_i of each barrier tower (`SafetyResult.barrier_margin`).
-        flags: `FLAGS` name → (S, B) bool (masked by `alive`).
-    """
-
-    x: torch.Tensor
-    u: torch.Tensor
-    h: torch.Tensor
-    alive: torch.Tensor
-    delta: torch.Tensor
-    elastic: torch.Tensor
-    margin: torch.Tensor
-    flags: dict[str, torch.Tensor]
-
-
-def rollout(
-    system: ControlAffineSDE,
-    controller: Callable[[torch.Tensor], SafetyResult],
-    x0: torch.Tensor,
-    dt: float,
-    noise: torch.Tensor,
-    barriers: Sequence[Callable[[torch.Tensor], torch.Tensor]] = (),
-    *,
-    integrator: Integrator | None = None,
-    checkpoint_every: int | None = None,
-    truncate_every: int | None = None,
-    state_grad_clip: float | None = None,
-) -> Trajectory:
-    """A differentiable closed-loop rollout for training: gradients flow from every output to x0, to the
-    controller's parameters and through the integrator, with the noise `noise` (S, B, substeps, w) fixed
-    (pathwise gradients).
-
-    Memory: with `checkpoint_every = W` the periods run in windows of W under activation checkpointing
-    (`torch.utils.checkpoint`, non-reentrant): only the states at window boundaries and one window's graph
-    are held, and the backward pass recomputes each window from its saved start with the same, pre-drawn
-    increments — exact full-horizon gradients. `None` keeps the whole graph. The controller must be
-    deterministic (the towers and the exact QP are) and already set up (call it once before: the towers'
-    first call checks the relative degree, which the recomputation would not repeat).
-
-    Gradient truncation: with `truncate_every = W` the state is detached every W periods, so that a
-    gradient reaches back at most W periods (truncated backpropagation through time). Through a long
-    closed loop the exact sensitivity of late states to early ones can grow without bound (measured on the
-    three-obstacle car: gradient norms of 1e4 … 1e11 once cars pass close to the goal, where the Lyapunov
-    row's reciprocal 1/χ is large); truncation trades that exactness for a usable signal. The gains still
-    receive the gradient of every period's control.
-
-    Gradient clipping through time: with `state_grad_clip = c` the gradient flowing back into each state
-    x_k is clipped, per trajectory, to norm c — the explosion is bounded while the long-horizon direction
-    of the sensitivity is kept. On the three-obstacle car the exact gradient norm reached 1e4 … 1e11 and
-    training from d = 0 ended with 0/1000 goals; with c = 0.1 the norm stayed below 2 and 200/200 held-out
-    cars reached the goal (truncation to 25 or 100 periods: 1 and 6 of 200).
-    """
-    integrator, steps = _check_rollout(system, x0, noise.shape[0], dt, integrator, noise)
-    alive = (_barrier_values(barriers, x0) > 0).all(dim=1)
-    x, parts = x0, []
-    window = min(w for w in (checkpoint_every, truncate_every, steps) if w)
-    for k0 in range(0, steps, window):
-        if truncate_every and k0 and k0 % truncate_every == 0:
-            x = x.detach()
-        args = (
-            controller,
-            system,
-            integrator,
-            dt,
-            tuple(barriers),
-            x,
-            alive,
-            noise[k0 : k0 + window],
-            state_grad_clip,
+    out = {"u": u, "x": torch.where((alive & finite)[:, None], x_next, x), "finite": finite}
+    if isinstance(res, SafetyResult):
+        norm = torch.linalg.vector_norm(torch.cat([res.a[..., None], res.b], dim=-1), dim=-1)
+        out["delta"] = torch.where(alive, res.delta, torch.zeros_like(res.delta))
+        out["elastic"] = torch.where(
+            alive[:, None], res.barrier_violation / norm.clamp_min(1e-300), torch.zeros_like(norm)
         )
-        out = checkpoint(_window, *args, use_reentrant=False) if checkpoint_every else _window(*args)
-        x, alive = out["x"][-1], out["alive_next"]
-        parts.append(out)
-    cat = {
-        key: torch.cat([p[key] for p in parts])
-        for key in ("x", "u", "h", "alive", "delta", "elastic", "margin")
-    }
-    flags = {name: torch.cat([p["flags"][name] for p in parts]) for name in FLAGS}
-    h0 = _barrier_values(barriers, x0)
-    return Trajectory(
-        x=torch.cat([x0[None], cat["x"]]),
-        u=cat["u"],
-        h=torch.cat([h0[None], cat["h"]]),
-        alive=cat["alive"],
-        delta=cat["delta"],
-        elastic=cat["elastic"],
-        margin=cat["margin"],
-        flags=flags,
-    )
+        out["margin"] = res.barrier_margin
+        for name in FLAGS:
+            out[name] = getattr(res, name) & alive
+    return out
+
+
+_COMPILED: list = []
+
+
+def _compiled_period():
+    """`_period` through `torch.compile` (one program per batch shape, gradient mode and controller).
+
+    `fullgraph`: a graph break is an error, never a silent eager stretch. The number of programs dynamo
+    keeps per code object is raised to 64, since every layer (every test, every config) is a new entry."""
+    if not _COMPILED:
+        config = torch._dynamo.config
+        for name in ("recompile_limit", "cache_size_limit"):
+            if hasattr(config, name) and getattr(config, name) < 64:
+                setattr(config, name, 64)
+        _COMPILED.append(torch.compile(_period, dynamic=False, fullgraph=True))
+    return _COMPILED[0]
+
+
+def _window(
+    period,
+    controller,
+    system,
+    integrator,
+    dt,
+    barriers,
+    x,
+    alive,
+    dW,
+    state_grad_clip=None,
+    *,
+    bridge=False,
+    compiled=False,
+    bar=None,
+) -> dict:
+    """Periods len(dW) of `simulate` from (x, alive): the per-period outputs stacked along a first axis,
+    `alive_next`, and with `bridge` the Brownian-bridge crossing probabilities (B, K) of each period."""
+    acc: dict[str, list] = {}
+    h_now = _barrier_values(barriers, x)
+    for k in range(len(dW)):
+        if compiled and not torch.is_grad_enabled():
+            out = period(controller, system, integrator, dt, x, alive, dW[k])
+        else:  # the eager towers' reference engine differentiates even without gradients asked for
+            with torch.enable_grad():
+                out = period(controller, system, integrator, dt, x, alive, dW[k])
+            if not torch.is_grad_enabled():
+                out = {key: v.detach() for key, v in out.items()}
+        x_next = out["x"]
+        if state_grad_clip is not None and x_next.requires_grad:
+            x_next.register_hook(_clip_rows(state_grad_clip))
+        h_next = _barrier_values(barriers, x_next)
+        out = {**out, "h": h_next, "alive": alive}
+        if bridge:
+            p = _bridge_probability(barriers, system, x, h_now, h_next, dt)
+            out["crossing"] = torch.where((h_now > 0) & (h_next > 0) & alive[:, None], p, torch.zeros_like(p))
+        for key, v in out.items():
+            acc.setdefault(key, []).append(v)
+        alive = alive & out["finite"] & (h_next > 0).all(dim=1)
+        x, h_now = x_next, h_next
+        if bar is not None:
+            bar.update(1)
+    stacked = {key: torch.stack(v) for key, v in acc.items()}
+    stacked["alive_next"] = alive
+    return stacked
 
 
 def _clip_rows(limit: float):
@@ -262,93 +315,72 @@ def _clip_rows(limit: float):
     return hook
 
 
-def _window(controller, system, integrator, dt, barriers, x, alive, noise, state_grad_clip=None) -> dict:
-    """Periods `noise.shape[0]` of `rollout` from (x, alive): stacked per-period outputs."""
-    keys = ("x", "u", "h", "alive", "delta", "elastic", "margin")
-    acc: dict[str, list] = {k: [] for k in keys}
-    flags: dict[str, list] = {name: [] for name in FLAGS}
-    for k in range(noise.shape[0]):
-        res, u, x_next, finite = _period(controller, system, integrator, dt, x, alive, noise[k])
-        if state_grad_clip is not None and x_next.requires_grad:
-            x_next.register_hook(_clip_rows(state_grad_clip))
-        h_next = _barrier_values(barriers, x_next)
-        norm = torch.linalg.vector_norm(torch.cat([res.a[..., None], res.b], dim=-1), dim=-1).clamp_min(
-            1e-300
-        )
-        acc["x"].append(x_next)
-        acc["u"].append(u)
-        acc["h"].append(h_next)
-        acc["alive"].append(alive)
-        acc["delta"].append(torch.where(alive, res.delta, torch.zeros_like(res.delta)))
-        acc["elastic"].append(
-            torch.where(alive[:, None], res.barrier_violation / norm, torch.zeros_like(norm))
-        )
-        acc["margin"].append(res.barrier_margin)
-        for name in FLAGS:
-            flags[name].append(getattr(res, name) & alive)
-        alive = alive & finite & (h_next > 0).all(dim=1)
-        x = x_next
-    out = {k: torch.stack(v) for k, v in acc.items()}
-    out["flags"] = {name: torch.stack(v) for name, v in flags.items()}
-    out["alive_next"] = alive
-    return out
+def _check_rollout(system, x0, steps, dt, integrator, noise) -> Integrator:
+    system.check_state(x0, "x0")
+    if isinstance(dt, bool) or not isinstance(dt, float | int) or not (math.isfinite(dt) and dt > 0):
+        raise ValueError(f"dt must be a float > 0 (finite), got {dt!r}")
+    integrator = Integrator.for_system(system, dt) if integrator is None else integrator
+    shape = (steps, x0.shape[0], integrator.substeps, system.noise_dim)
+    if noise is not None and tuple(noise.shape) != shape:
+        raise ValueError(f"noise must have shape {shape} (periods, B, substeps, w), got {tuple(noise.shape)}")
+    return integrator
 
 
-@dataclass
 class _Record:
-    """What `simulate` keeps, period by period."""
+    """What `simulate` keeps, window by window: the stacked outputs of `_window`."""
 
-    x0: torch.Tensor
-    h0: torch.Tensor
-    control_dim: int
+    def __init__(self, x0: torch.Tensor, h0: torch.Tensor, control_dim: int):
+        self.x0, self.h0, self.control_dim = x0, h0, control_dim
+        self.alive = (h0 > 0).all(dim=1)
+        self.parts: list[dict[str, torch.Tensor]] = []
 
-    def __post_init__(self) -> None:
-        B = self.x0.shape[0]
-        self.xs, self.us, self.h, self.alive_steps, self.deltas = [self.x0], [], [self.h0], [], []
-        self.flags: dict[str, list[torch.Tensor]] = {name: [] for name in FLAGS}
-        self.alive = (self.h0 > 0).all(dim=1)
-        self.diverged = torch.zeros(B, dtype=torch.bool, device=self.x0.device)
-        self.log_no_cross = torch.zeros(B, dtype=self.x0.dtype, device=self.x0.device)
+    def append(self, out: dict[str, torch.Tensor]) -> None:
+        self.parts.append(out)
 
-    def period(self, out, u, x_next, h_next, finite, crossing) -> None:
-        """Record one period: the controller's answer, the next state, and who is still running."""
-        alive = self.alive
-        if isinstance(out, SafetyResult):
-            for name in FLAGS:
-                self.flags[name].append(getattr(out, name) & alive)
-            self.deltas.append(out.delta.detach().to(x_next.dtype))
-        if crossing is not None:  # the Brownian-bridge probability of a crossing within the period
-            p = torch.where(
-                (self.h[-1] > 0) & (h_next > 0) & alive[:, None], crossing, torch.zeros_like(crossing)
-            )
-            self.log_no_cross = self.log_no_cross + torch.log1p(-p.clamp(max=1 - 1e-16)).sum(dim=1)
-        self.diverged = self.diverged | (alive & ~finite)
-        self.alive_steps.append(alive)
-        self.us.append(u)
-        self.xs.append(x_next)
-        self.h.append(h_next)
-        self.alive = alive & finite & (h_next > 0).all(dim=1)
+    def _cat(self, key: str) -> torch.Tensor | None:
+        if not self.parts or key not in self.parts[0]:
+            return None
+        return torch.cat([p[key] for p in self.parts])
 
-    def rollout(self, dt: float, integrator: Integrator) -> Rollout:
-        x0 = self.x0
-        B, steps = x0.shape[0], len(self.us)
-        h_all = torch.stack(self.h)
+    def rollout(self, dt: float, integrator: Integrator, bridge: bool) -> Rollout:
+        x0, B = self.x0, self.x0.shape[0]
+        steps = sum(p["u"].shape[0] for p in self.parts)
+        x = self._cat("x")
+        h = self._cat("h")
+        alive = self._cat("alive")
+        finite = self._cat("finite")
+        u = self._cat("u")
+        x_all = torch.cat([x0[None], x]) if x is not None else x0[None]
+        h_all = torch.cat([self.h0[None], h]) if h is not None else self.h0[None]
+        if alive is None:
+            alive = torch.zeros(0, B, dtype=torch.bool, device=x0.device)
+            finite = alive
+        diverged = (alive & ~finite).any(dim=0)
         violated = (h_all <= 0).any(dim=2).any(dim=0)
-        bridge = torch.where(violated, torch.ones_like(self.log_no_cross), -torch.expm1(self.log_no_cross))
-        empty = torch.zeros(0, B, dtype=torch.bool, device=x0.device)
+        bridge_probability = None
+        if bridge:
+            crossing = self._cat("crossing")
+            log_no_cross = x0.new_zeros(B)
+            if crossing is not None:
+                log_no_cross = torch.log1p(-crossing.clamp(max=1 - 1e-16)).sum(dim=(0, 2))
+            bridge_probability = torch.where(
+                violated, torch.ones_like(log_no_cross), -torch.expm1(log_no_cross)
+            )
         return Rollout(
             t=torch.arange(steps + 1, dtype=x0.dtype, device=x0.device) * dt,
-            x=torch.stack(self.xs),
-            u=torch.stack(self.us) if self.us else x0.new_zeros(0, B, self.control_dim),
+            x=x_all,
+            u=u if u is not None else x0.new_zeros(0, B, self.control_dim),
             h=h_all,
-            alive=torch.stack(self.alive_steps) if self.alive_steps else empty,
+            alive=alive,
             violated=violated,
-            diverged=self.diverged,
-            bridge_probability=bridge,
+            diverged=diverged,
             dt=float(dt),
             integrator=integrator,
-            flags={name: torch.stack(v) for name, v in self.flags.items() if v},
-            delta=torch.stack(self.deltas) if self.deltas else None,
+            flags={name: v for name in FLAGS if (v := self._cat(name)) is not None},
+            delta=self._cat("delta"),
+            elastic=self._cat("elastic"),
+            margin=self._cat("margin"),
+            bridge_probability=bridge_probability,
         )
 
 

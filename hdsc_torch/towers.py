@@ -144,6 +144,20 @@ class _Tower(nn.Module):
         Only the first call of a tower checks the declared relative degree."""
         return self._evaluate(x, validate=False)
 
+    def traceable(self, x: torch.Tensor) -> bool:
+        """Whether `evaluate_traced` can run for this tower: the fast engine has derived it (set up at the
+        checked states `x` if needed, the relative degree checked). Host-side, before a compiled period."""
+        if not hasattr(self._engine, "traceable"):
+            return False
+        if not self._relative_degree_checked:
+            self._evaluate(x.to(self.dtype), validate=False)
+        return bool(self._engine.traceable(x.to(self.dtype)))
+
+    def evaluate_traced(self, x: torch.Tensor) -> TowerEvaluation:
+        """`evaluate_checked` as plain torch ops with no host synchronisation and no Python branch on data,
+        for a period compiled with `torch.compile` (`hdsc_torch.sim`); `traceable` must hold."""
+        return self._engine.evaluate_traced(x.to(self.dtype))
+
     def _evaluate(self, x: torch.Tensor, validate: bool) -> TowerEvaluation:
         x = x.to(self.dtype)
         check_lie = not self._relative_degree_checked

@@ -4,7 +4,7 @@
 a policy network π_θ(x) that gives the layer its u_ref. Each training step draws a batch of *episodes* —
 an episode id fixes, through a generator seeded by (seed, id), the initial state (x0 plus a uniform
 perturbation of half-width `x0_spread`) and the whole Brownian path — rolls them out with gradients
-(`hdsc_torch.sim.rollout`, pathwise: the increments are fixed, x carries gradients) and takes one step of
+(`hdsc_torch.sim.Backprop`, pathwise: the increments are fixed, x carries gradients) and takes one step of
 Adam on the loss below. Episode ids are the data (`EpisodeData`): training ids 0, 1, …; validation and test
 ids are fixed, held out, and start from x0 exactly.
 
@@ -64,7 +64,7 @@ from hdsc_torch.experiment import (
     check_positive,
     merge_rollouts,
 )
-from hdsc_torch.sim import Trajectory
+from hdsc_torch.sim import Backprop, Rollout
 
 __all__ = [
     "LOSS_WEIGHTS",
@@ -109,15 +109,17 @@ class SafetyLearner(pl.LightningModule):
         checkpoint_every: periods per checkpointed window of the rollout (memory ∝ one window); None keeps
             the whole graph.
         truncate_every: the gradient reaches back at most this many periods (truncated backpropagation
-            through time, `hdsc_torch.sim.rollout`); None: exact gradients through the whole horizon.
+            through time, `hdsc_torch.sim.Backprop`); None: exact gradients through the whole horizon.
         state_grad_clip: clip, per trajectory, the norm of the gradient flowing back into each state
-            (`hdsc_torch.sim.rollout`); None: exact gradients.
+            (`hdsc_torch.sim.Backprop`); None: exact gradients.
         causal_safety: evaluate the `elastic` and `recovery` terms with the towers' gains held fixed
             (`_frozen_safety_terms`), so that they reach the gains only through the closed loop's states
             and controls; False: the rollout's own values, whose direct derivative in the gains rewards
             redefining the certificate at a state rather than avoiding the state.
         seed: the global seed of the episodes (with the episode id it seeds each episode's generator).
         figure_trajectories: how many validation trajectories the TensorBoard figures draw.
+        compile: run each closed-loop period as one compiled program (`hdsc_torch.sim`, compiled
+            periods; `Experiment`).
     """
 
     def __init__(
@@ -143,11 +145,14 @@ class SafetyLearner(pl.LightningModule):
         causal_safety: bool = False,
         seed: int = 0,
         figure_trajectories: int = 7,
+        compile: bool = False,
     ):
         super().__init__()
         self.save_hyperparameters()
         self.automatic_optimization = False
-        self.experiment = Experiment(layer, task, x0, x0_spread, T, dt, integrator, nominal, policy, seed)
+        self.experiment = Experiment(
+            layer, task, x0, x0_spread, T, dt, integrator, nominal, policy, seed, compile
+        )
         self.layer, self.policy = self.experiment.layer, self.experiment.policy
         if not train_layer and self.policy is None:
             raise ValueError(
@@ -185,22 +190,16 @@ class SafetyLearner(pl.LightningModule):
         checkpoint_every: int | None = None,
         truncate_every: int | None = None,
         state_grad_clip: float | None = None,
-    ) -> Trajectory:
-        """The differentiable rollout of the episodes `ids` (`hdsc_torch.sim.rollout`); exact gradients
+    ) -> Rollout:
+        """The differentiable rollout of the episodes `ids` (`hdsc_torch.sim.Backprop`); exact gradients
         unless `truncate_every` or `state_grad_clip` say otherwise."""
         x0, noise = self.experiment.episodes(ids, spread)
         if self._noise_fingerprint is None and spread:
             self._noise_fingerprint = float(noise.sum())
-        return self.experiment.rollout(
-            x0,
-            noise,
-            checkpoint_every=checkpoint_every,
-            truncate_every=truncate_every,
-            state_grad_clip=state_grad_clip,
-        )
+        return self.experiment.rollout(x0, noise, Backprop(checkpoint_every, truncate_every, state_grad_clip))
 
     # -- the loss -------------------------------------------------------------------------------------
-    def loss_terms(self, traj: Trajectory) -> dict[str, torch.Tensor]:
+    def loss_terms(self, traj: Rollout) -> dict[str, torch.Tensor]:
         """The documented loss terms (scalars) and their weighted sum `total`."""
         d = self.experiment.goal.distance(traj.x)  # (S + 1, B)
         d0 = d[0].clamp_min(1e-6)
@@ -235,7 +234,7 @@ class SafetyLearner(pl.LightningModule):
         terms["total"] = sum(self.weights[k] * v for k, v in terms.items())
         return terms
 
-    def _frozen_safety_terms(self, traj: Trajectory) -> dict[str, torch.Tensor]:
+    def _frozen_safety_terms(self, traj: Rollout) -> dict[str, torch.Tensor]:
         """The `elastic` and `recovery` terms with the towers judged at fixed gains θ̄ = θ.detach() at every
         state the closed loop reached (k ≥ 1); at x_0, which no control caused, the rollout's own values:
 
@@ -275,15 +274,17 @@ class SafetyLearner(pl.LightningModule):
             "recovery": torch.log1p(torch.relu(-margin)).sum(dim=2).mean(),
         }
 
-    def rates(self, traj: Trajectory) -> dict[str, float]:
+    def rates(self, traj: Rollout) -> dict[str, float]:
         """Violation and goal-reached rates over the batch, and per-period step rates."""
         running = traj.alive.sum().clamp_min(1)
         violated = (traj.h <= 0).any(dim=2).any(dim=0)
-        reached = self.experiment.goal.reached(traj.x).any(dim=0)
+        reached_t = self.experiment.goal.reached(traj.x)  # (S + 1, B)
+        reached = reached_t.any(dim=0)
         f = traj.flags
         return {
             "violation_rate": float(violated.double().mean()),
             "goal_reached_rate": float(reached.double().mean()),
+            "at_goal_rate": float((reached_t[-1] & ~violated).double().mean()),
             "infeasible_rate": float((~f["feasible"] & traj.alive).sum() / running),
             "recovery_rate": float(f["recovery"].sum() / running),
             "off_lyapunov_rate": float((~f["lyapunov_in_domain"] & traj.alive).sum() / running),
@@ -384,7 +385,7 @@ class SafetyLearner(pl.LightningModule):
                     f"gains/{name.replace('log_', '')}", values.flatten().cpu(), self.global_step
                 )
 
-    def _log_figures(self, traj: Trajectory) -> None:
+    def _log_figures(self, traj: Rollout) -> None:
         writer = _tensorboard(self)
         if writer is None or not self.trainer.is_global_zero:
             return
@@ -570,22 +571,24 @@ class LayerExport(pl.Callback):
 def _before_after(before: dict[str, Any] | None, after: dict[str, Any]) -> str:
     def row(name: str, m: dict[str, Any] | None) -> str:
         if m is None:
-            return f"| {name} | — | — | — | — | — | — | — |"
+            return f"| {name} | — | — | — | — | — | — | — | — |"
         v, g, r = m["violations"], m["goal_reached"], m.get("step_rates", {})
+        a = m.get("at_goal_at_T", {"count": 0, "ci95": [0.0, 0.0]})
         t = m["time_to_goal"]["mean"]
         return (
             f"| {name} | {v['count']}/{m['trajectories']} (≤ {100 * v['ci95'][1]:.2f} %) | "
             f"{g['count']}/{m['trajectories']} ({100 * g['ci95'][0]:.1f}–{100 * g['ci95'][1]:.1f} %) | "
+            f"{a['count']}/{m['trajectories']} ({100 * a['ci95'][0]:.1f}–{100 * a['ci95'][1]:.1f} %) | "
             f"{'—' if t is None else f'{t:.2f} s'} | {m['final_distance']['mean']:.3f} | "
             f"{_steps(r, 'infeasible')} | {_steps(r, 'recovery')} | {_steps(r, 'off_lyapunov_domain')} |"
         )
 
     head = (
-        "| held-out | collisions (95 % upper) | goal reached (95 % CI) | time to goal | final distance "
-        "| infeasible steps | recovery steps | off-Lyapunov-domain steps |"
+        "| held-out | collisions (95 % upper) | goal reached (95 % CI) | at the goal at T (95 % CI) "
+        "| time to goal | final distance | infeasible steps | recovery steps | off-Lyapunov-domain steps |"
     )
     rows = [row("before", before), row("after", after)]
-    return "\n".join([head, "|---|---|---|---|---|---|---|---|", *rows])
+    return "\n".join([head, "|---|---|---|---|---|---|---|---|---|", *rows])
 
 
 def _steps(rates: dict[str, Any], key: str) -> str:

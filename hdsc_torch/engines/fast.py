@@ -130,6 +130,26 @@ class FastEngine:
             ev.grad_norm = torch.stack(rest[P * m :], dim=1)
         return ev
 
+    def traceable(self, x: torch.Tensor) -> bool:
+        """Set up at `x` if needed, and say whether `evaluate_traced` can run: the tower is derived (no
+        fallback). Host-side; call it before tracing or compiling a closed-loop period."""
+        token = _state_token(self.tower)
+        if token != self._token:
+            self._setup(x, token)
+        return self._fallback_reason is None
+
+    def evaluate_traced(self, x: torch.Tensor) -> TowerEvaluation:
+        """Levels and the top row by the generated code's plain torch ops, with no set-up check and no
+        custom autograd function: what `torch.compile` traces (its AOT autograd derives the backward and
+        fuses it). The caller has checked `traceable` for this configuration."""
+        assert self._artefact is not None and self._fallback_reason is None
+        art = self._artefact
+        out = art.rows.forward(x, self._parameters())
+        m = self.tower.system.control_dim
+        L = len(art.derivation.levels)
+        levels = torch.stack(out[:L], dim=1) if L else x.new_zeros(x.shape[0], 0)
+        return TowerEvaluation(x=x, levels=levels, a=out[L], b=torch.stack(out[L + 1 : L + 1 + m], dim=1))
+
     def _reference_engine(self) -> ReferenceEngine:
         if self._reference is None:
             self._reference = ReferenceEngine(self.tower)

@@ -151,10 +151,11 @@ def unconstrained(p: Problem) -> QPSolution:
 
 
 def max_violation(G: Tensor, h: Tensor, z: Tensor) -> Tensor:
-    """`(B,)` `max(0, maxᵢ (G z − h)ᵢ)`, detached."""
-    with torch.no_grad():
-        r = (G @ z.unsqueeze(-1)).squeeze(-1) - h
-        return r.amax(-1).clamp_min(0.0) if r.shape[-1] > 0 else z.new_zeros(z.shape[0])
+    """`(B,)` `max(0, maxᵢ (G z − h)ᵢ)`, detached (of detached inputs: no `torch.no_grad` block, which a
+    `torch.cond` branch of a compiled period cannot hold, `hdsc_torch.qp._exact.solve_fixed`)."""
+    G, h, z = G.detach(), h.detach(), z.detach()
+    r = (G @ z.unsqueeze(-1)).squeeze(-1) - h
+    return r.amax(-1).clamp_min(0.0) if r.shape[-1] > 0 else z.new_zeros(z.shape[0])
 
 
 def finish(

@@ -73,6 +73,7 @@ from __future__ import annotations
 
 import itertools
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import lru_cache
 from typing import Literal
@@ -83,7 +84,16 @@ from torch import Tensor
 from hdsc_torch._config import check_option
 
 from ._common import Problem, QPSolution, finish, unconstrained
-from ._rowspace import LAMBDA_RTOL, PIVOT_REL, PIVOT_TOL, RowSpace, masked_cholesky, row_space, verify
+from ._rowspace import (
+    LAMBDA_RTOL,
+    PIVOT_REL,
+    PIVOT_TOL,
+    RowSpace,
+    masked_cholesky,
+    row_space,
+    row_space_unchecked,
+    verify,
+)
 
 __all__ = ["ENUMERATION_MAX_SETS", "count_candidate_sets", "select_active_set", "solve_exact"]
 
@@ -342,8 +352,11 @@ def _check_chosen(rs: RowSpace, idx: Tensor, lam: Tensor, rtol: float) -> Tensor
     """Primal feasibility of the chosen sets `idx (B, s)` (dummy index k) with multipliers `lam (B, s)`."""
     M, r = rs.M, rs.r
     B, k = r.shape
-    Mz = torch.cat([M, M.new_zeros(B, k, 1)], 2)
-    cols = Mz.gather(2, idx.unsqueeze(1).expand(B, k, idx.shape[1]))  # (B, k, s)
+    # columns M[:, :, idx] with the dummy index k as a zero column (a gather and a mask rather than a cat
+    # with a zero column: inductor writes a cat's inputs into the cat's buffer, and a torch.cond that then
+    # receives M as a strided view of it fails in torch 2.13)
+    real = (idx < k).to(M.dtype).unsqueeze(1)
+    cols = M.gather(2, idx.clamp(max=k - 1).unsqueeze(1).expand(B, k, idx.shape[1])) * real  # (B, k, s)
     slack = r - (cols @ lam.unsqueeze(-1)).squeeze(-1)
     tol = rtol * (rs.z0n.unsqueeze(-1) + rs.habs) + LAMBDA_RTOL * lam.abs().sum(-1, keepdim=True)
     viol = (slack - tol).masked_fill(rs.zero_row, -math.inf)
@@ -520,6 +533,29 @@ def _kkt_solve(p: Problem, idx: Tensor, mask: Tensor) -> tuple[Tensor, Tensor]:
     return sol[:, :n], sol[:, n:]
 
 
+def _kkt_row_space(p: Problem, Q_inv: Tensor, idx: Tensor, mask: Tensor) -> tuple[Tensor, Tensor]:
+    """Differentiable `(z (B, n), λ_A (B, s))` on the chosen, padded active set, in the row space:
+
+        M_AA λ_A = r_A,   z = z₀ − Q⁻¹G_Aᵀ λ_A,   z₀ = −Q⁻¹q,  M = G Q⁻¹ Gᵀ,  r = G z₀ − h,
+
+    with `M_AA` solved by the unrolled LDLᵀ of `_ldl_solve` (elementwise, recorded by autograd; unused
+    slots are identity rows with r = 0, so their λ is 0). Algebraically the KKT solve of `_kkt_solve`;
+    `Q_inv` (`Q⁻¹`, treated as data: the safety layer's Q carries no gradient) replaces its factorisation."""
+    B, n = p.q.shape
+    s = idx.shape[-1]
+    m = mask.to(p.q.dtype)
+    GA = p.G.gather(1, idx.unsqueeze(-1).expand(B, s, n)) * m.unsqueeze(-1)  # (B, s, n)
+    hA = p.h.gather(1, idx) * m
+    z0 = -(Q_inv @ p.q.unsqueeze(-1)).squeeze(-1)  # (B, n)
+    WA = Q_inv @ GA.mT  # (B, n, s)
+    MA = GA @ WA + torch.diag_embed(1.0 - m)  # (B, s, s)
+    rA = (GA @ z0.unsqueeze(-1)).squeeze(-1) - hA  # (B, s)
+    lam, _ = _ldl_solve([[MA[:, i, j] for j in range(s)] for i in range(s)], [rA[:, i] for i in range(s)])
+    lam_t = torch.stack(lam, -1) * m
+    z = z0 - (WA @ lam_t.unsqueeze(-1)).squeeze(-1)
+    return z, lam_t
+
+
 def select_active_set(
     rs: RowSpace,
     G: Tensor,
@@ -573,4 +609,80 @@ def solve_exact(
     lamA = lamA.detach() * mask
     multipliers = torch.zeros(B, k, dtype=p.q.dtype, device=dev).scatter_add_(1, idx, lamA)
     active = torch.zeros(B, k, dtype=torch.int64, device=dev).scatter_add_(1, idx, mask.to(torch.int64)) > 0
+    return finish(p, z, feasible, multipliers.clamp_min(0.0), active, optimal)
+
+
+# --------------------------------------------------------------------------------------------------------
+# A fixed candidate list: the whole selection as straight-line tensor code (for a compiled period)
+
+
+def candidate_sets(
+    support: Sequence[int], pairs: Sequence[tuple[int, int]], n: int
+) -> tuple[tuple[int, ...], ...]:
+    """The candidate active sets of a problem *structure*: `support[i]`, a bit mask of the columns row `i`
+    may use (bit c for column c), and `pairs`, the rows that can never be active together (parallel rows
+    such as `u₁ ≤ 1` and `−u₁ ≤ 1`). A caller that knows its rows' structure (the safety layer does) gets
+    the list once, with no look at the data (`solve_fixed`)."""
+    return _candidate_list(len(support), n, tuple(int(s) for s in support), tuple(sorted(map(tuple, pairs))))
+
+
+def fixed_table(sets: tuple[tuple[int, ...], ...], k: int, n: int, device: torch.device | str) -> _Table:
+    """The index tensors of a fixed candidate list (`solve_fixed`), made once, outside any compiled code."""
+    return _table(sets, k, min(n, k), torch.device(device))
+
+
+def solve_fixed(
+    p: Problem, tb: _Table, Q_inv: Tensor, rtol: float = 1e-9, *, nested: bool = False
+) -> QPSolution:
+    """The exact backend on a fixed candidate list (`fixed_table`), as tensor code for fixed shapes, so that
+    it can run inside one compiled program (`torch.compile(fullgraph=True)`).
+
+    Same answer as `solve_exact(method="enumerate")` whenever the table's sets contain that method's
+    candidate list (a superset is harmless: a set that is singular in a sample fails its pivot test
+    there): the dual-feasible candidate of greatest objective where it verifies, else the full test of
+    every candidate. Only when some sample's candidate fails to verify (an infeasible problem, a rounding
+    tie) does the full test run, for the whole batch, kept elementwise where it is needed (the eager path
+    gathers those samples instead, which a fixed-shape program cannot): a `torch.cond`, so that the
+    program stays one graph. `p` must be valid (finite, `Q` positive definite) and `Q_inv` (B, n, n) must
+    be `Q⁻¹` (the caller knows it: the safety layer's `Q` is block diagonal): nothing is checked here.
+    `nested`: the call is already inside a `torch.cond` branch (the layer's elastic path), where the full
+    test runs unconditionally (torch 2.13's inductor mislays the strides of a cond within a cond).
+
+    No factorisation runs: the row space is one product with `Q_inv`, and the differentiable solve on the
+    chosen set is `_kkt_row_space` (the unrolled LDLᵀ of the selection, now recorded by autograd), the
+    same implicit-function gradient as `_kkt_solve`'s KKT system, in the row space."""
+    B, k = p.B, p.k
+    f64 = torch.float64
+    # the selection works on detached copies: no graph is recorded (a `torch.no_grad` block inside a
+    # `torch.cond` branch fails AOT autograd's backward in torch 2.13)
+    rs = row_space_unchecked(*(t.detach().to(f64) for t in (p.Q, p.q, p.G, p.h, Q_inv)))
+    S = tb.rows.shape[0]
+    chosen, lam = _enumerate_dual_kernel(rs.M, rs.r, rs.habs, rs.z0n, tb.mflat, tb.vflat, S, rtol)
+    idx = tb.rows[chosen]
+    valid = _check_chosen(rs, idx, lam, rtol)
+
+    def verified(idx, valid, M, r, habs, z0n, zero_row, zero_infeasible, rows, mflat, vflat):
+        feasible = ~zero_infeasible
+        return idx.clone(), feasible, feasible.clone()
+
+    def full_test(idx, valid, M, r, habs, z0n, zero_row, zero_infeasible, rows, mflat, vflat):
+        c2, pf2, v2 = _enumerate_full_kernel(M, r, habs, z0n, zero_row, rows, mflat, vflat, rtol)
+        feasible = (valid | pf2) & ~zero_infeasible
+        return torch.where(valid[:, None], idx, rows[c2]), feasible, (valid | v2) & feasible
+
+    # the full test only where some sample's candidate fails to verify: `torch.cond`, one program
+    operands = (idx, valid, rs.M, rs.r, rs.habs, rs.z0n, rs.zero_row, rs.zero_infeasible, tb.rows)
+    operands = (*operands, tb.mflat, tb.vflat)
+    if nested:  # inside another torch.cond's branch: no cond within a cond (inductor mislays its strides)
+        idx, feasible, optimal = full_test(*operands)
+    else:
+        idx, feasible, optimal = torch.cond(valid.all(), verified, full_test, operands)
+    mask = idx < k
+    idx = torch.where(mask, idx, 0)
+    z, lamA = _kkt_row_space(p, Q_inv.to(p.q.dtype), idx, mask)
+    lamA = lamA.detach() * mask
+    multipliers = torch.zeros(B, k, dtype=p.q.dtype, device=p.q.device).scatter_add(1, idx, lamA)
+    active = (
+        torch.zeros(B, k, dtype=torch.int64, device=p.q.device).scatter_add(1, idx, mask.to(torch.int64)) > 0
+    )
     return finish(p, z, feasible, multipliers.clamp_min(0.0), active, optimal)

@@ -79,15 +79,27 @@ def row_space(p: Problem) -> RowSpace:
     h = p.h.detach().to(torch.float64)
     _, info = torch.linalg.cholesky_ex(Q)
     check_pd(info)
+    return row_space_unchecked(Q, q, G, h)
+
+
+def row_space_unchecked(Q: Tensor, q: Tensor, G: Tensor, h: Tensor, Q_inv: Tensor | None = None) -> RowSpace:
+    """`row_space` of float64 inputs whose `Q` is known to be positive definite (no host synchronisation);
+    with `Q_inv` (B, n, n) given, no factorisation either (one product)."""
     k = h.shape[1]
-    # one LU solve for Q⁻¹[Gᵀ, q] and one product for G Q⁻¹ [Gᵀ, q] (faster than Cholesky solves for
-    # batches of tiny matrices on CPU; backward stable, Q is positive definite)
-    X = torch.linalg.solve(Q, torch.cat([G.mT, q.unsqueeze(-1)], -1))  # (B, n, k+1)
-    Y = G @ X  # (B, k, k+1)
-    W, z0 = X[..., :k], -X[..., k:]
-    M = Y[..., :k]
+    if Q_inv is not None:  # separate products, no slices: inductor's torch.cond wants whole buffers
+        W = Q_inv @ G.mT  # (B, n, k)
+        z0 = -(Q_inv @ q.unsqueeze(-1))  # (B, n, 1)
+        M = G @ W
+        r = (G @ z0).squeeze(-1) - h
+    else:
+        # one LU solve for Q⁻¹[Gᵀ, q] and one product for G Q⁻¹ [Gᵀ, q] (faster than Cholesky solves for
+        # batches of tiny matrices on CPU; backward stable, Q is positive definite)
+        X = torch.linalg.solve(Q, torch.cat([G.mT, q.unsqueeze(-1)], -1))  # (B, n, k+1)
+        Y = G @ X  # (B, k, k+1)
+        W, z0 = X[..., :k], -X[..., k:]
+        M = Y[..., :k]
+        r = -Y[..., k] - h
     M = 0.5 * (M + M.mT)
-    r = -Y[..., k] - h
     d = M.diagonal(dim1=-2, dim2=-1)
     zero_row = ~(d > ZERO_ROW_TOL)
     s = torch.where(zero_row, 0.0, d.clamp_min(ZERO_ROW_TOL).rsqrt())

@@ -1,0 +1,148 @@
+"""The compiled closed-loop period against the eager reference (`hdsc_torch.sim`, compiled periods).
+
+Both run the same episodes; the compiled period takes the traced layer (`SafetyLayer.solve_traced`: a fixed
+candidate list, the elastic re-solve behind one host-side branch) through `torch.compile`. States,
+controls, flags and the gradients of a loss with respect to every learnable parameter and to x0 must agree
+to 1e−12 (relative to each tensor's scale). Each case compiles a forward-and-backward program and an
+inference one, which is why the horizons are short: the agreement is per period, and a short horizon
+already runs every branch the shipped configs reach (recovery and elastic periods are forced below).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+
+from hdsc_torch.experiment import load_config
+from hdsc_torch.layer import SafetyLayer
+from hdsc_torch.sim import Backprop, simulate
+from hdsc_torch.training import SafetyLearner
+
+ROOT = Path(__file__).resolve().parents[1]
+D = torch.float64
+TOL = 1e-12
+
+
+def _close(a: torch.Tensor, b: torch.Tensor) -> float:
+    """max |a − b| / max(1, max |b|)."""
+    scale = max(1.0, float(b.abs().max())) if b.numel() else 1.0
+    return float((a - b).abs().max()) / scale if b.numel() else 0.0
+
+
+def _learner(name: str, **model) -> SafetyLearner:
+    config = load_config(ROOT / "configs" / f"{name}.yaml")["model"]
+    return SafetyLearner(**{**config, **model})
+
+
+def _run(m: SafetyLearner, ids: torch.Tensor, periods: int, compiled: bool):
+    """Forward + backward of a loss over a short training rollout; returns the rollout and the gradients."""
+    m.experiment.compile = compiled
+    m.zero_grad()
+    x0, noise = m.experiment.episodes(ids, spread=True)
+    x0 = x0.clone().requires_grad_(True)
+    roll = m.experiment.rollout(x0, noise[:periods], Backprop(state_grad_clip=m.state_grad_clip))
+    loss = roll.x.pow(2).sum() + roll.u.pow(2).sum() + roll.elastic.sum() + roll.delta.sum()
+    loss.backward()
+    grads = {name: p.grad.clone() for name, p in m.named_parameters() if p.grad is not None}
+    grads["x0"] = x0.grad.clone()
+    return roll, grads
+
+
+def _agree(m: SafetyLearner, ids: torch.Tensor, periods: int, inference: bool) -> None:
+    eager, g_eager = _run(m, ids, periods, compiled=False)
+    comp, g_comp = _run(m, ids, periods, compiled=True)
+    for name in ("x", "u", "h", "delta", "elastic", "margin"):
+        err = _close(getattr(comp, name).detach(), getattr(eager, name).detach())
+        assert err <= TOL, f"{name}: compiled and eager differ by {err:.2e}"
+    for name in eager.flags:
+        assert torch.equal(comp.flags[name], eager.flags[name]), name
+    assert set(g_comp) == set(g_eager) and len(g_eager) > 1
+    for name, g in g_eager.items():
+        err = _close(g_comp[name], g)
+        assert err <= TOL, f"gradient of {name}: compiled and eager differ by {err:.2e}"
+    if not inference:
+        return
+    # without gradients too (an inference program), with the Brownian-bridge estimate
+    ids_eval = ids[:4]
+    m.experiment.compile = False
+    with torch.no_grad():
+        ev = m.experiment.evaluate(ids_eval)
+    m.experiment.compile = True
+    with torch.no_grad():
+        ev_c = m.experiment.evaluate(ids_eval)
+    for name in ("x", "u", "bridge_probability"):
+        assert _close(getattr(ev_c, name), getattr(ev, name)) <= TOL, name
+
+
+def test_car_three_obstacles_compiled_equals_eager():
+    m = _learner("car_three_obstacles", T=0.3)
+    _agree(m, torch.arange(8), 30, inference=True)
+
+
+def test_pendulum_compiled_equals_eager():
+    """Forward and backward only: the pendulum's r = 4 towers make its programs the slowest to compile
+    (about 90 s each on the 2-core CPU), and the inference program is the car's case already."""
+    m = _learner("elastic_pendulum", T=0.1)
+    _agree(m, torch.arange(4), 10, inference=False)
+
+
+def test_custom_system_compiled_equals_eager_through_every_branch():
+    """A user's system (tests/systems_for_tests.py), with bounds so tight that the hard QP is infeasible in
+    some periods: the elastic branch, compiled on first use, against the eager re-solve."""
+    from systems_for_tests import NoisySingleIntegrator2
+
+    from hdsc_torch.functions import Ball, QuadraticLyapunov
+    from hdsc_torch.towers import BarrierTower, LyapunovTower
+
+    system = NoisySingleIntegrator2()
+    barrier = BarrierTower(system, Ball([1.0, 0.0], 0.5, safe="outside"), 1, gamma=0.3, alpha=2.0)
+    lyap = LyapunovTower(system, QuadraticLyapunov([2.0, 0.0]), 1, d=0.0)
+    layer = SafetyLayer(
+        system, [barrier], lyap, Q=[1.0, 2.0], p=100.0, u_lo=[-0.05, -0.05], u_hi=[0.05, 0.05]
+    )
+    x0 = torch.tensor([[0.3, -1.0], [0.2, -0.8], [0.0, 0.05], [-0.1, 0.0]], dtype=D)
+    noise = torch.randn(40, 4, 1, 2, dtype=D, generator=torch.Generator().manual_seed(3)) * 0.1
+    assert layer.prepare_traced(x0)
+
+    def run(compiled: bool):
+        layer.zero_grad()
+        x = x0.clone().requires_grad_(True)
+        controller = layer.solve_traced if compiled else layer.solve
+        roll = simulate(
+            system,
+            controller,
+            x,
+            0.4,
+            0.01,
+            [barrier.function],
+            noise=noise,
+            gradients=Backprop(),
+            compile=compiled,
+        )
+        (roll.x.pow(2).sum() + roll.elastic.sum() + roll.u.sum()).backward()
+        return roll, [x.grad.clone()] + [p.grad.clone() for p in layer.parameters() if p.grad is not None]
+
+    eager, g_eager = run(False)
+    comp, g_comp = run(True)
+    assert not bool(eager.flags["feasible"].all()), "the case must reach the elastic branch"
+    assert _close(comp.x.detach(), eager.x.detach()) <= TOL
+    assert _close(comp.u.detach(), eager.u.detach()) <= TOL
+    assert all(torch.equal(comp.flags[k], eager.flags[k]) for k in eager.flags)
+    assert len(g_eager) == len(g_comp) > 1
+    for a, b in zip(g_comp, g_eager, strict=True):
+        assert _close(a, b) <= TOL
+
+
+def test_prepare_traced_refuses_what_cannot_be_compiled():
+    m = _learner("car_three_obstacles", T=0.1)
+    layer = m.layer
+    x = m.experiment.x0[None]
+    assert layer.prepare_traced(x)
+    strict = SafetyLayer.from_config({**layer.config(), "mode": "strict"})
+    assert not strict.prepare_traced(x)
+    with pytest.warns(UserWarning, match="cannot be traced"):
+        m2 = _learner("car_three_obstacles", T=0.1, compile=True)
+        m2.layer.mode = "strict"
+        m2.experiment.controller(x)
