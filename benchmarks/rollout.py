@@ -179,6 +179,7 @@ def main() -> None:
     ap.add_argument("--device", default="cpu", help="cpu or cuda")
     ap.add_argument("--memory", action="store_true", help="also measure the peak memory (two 8 s rollouts)")
     ap.add_argument("--no-qp", action="store_true", help="skip the QP comparison on real states")
+    ap.add_argument("--no-period", action="store_true", help="skip the period and share tables (QP only)")
     ap.add_argument("--memory-child", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.memory_child:
@@ -195,6 +196,8 @@ def main() -> None:
     )
     cases = [("car, 3 obstacles", car, b, args.periods) for b in args.batches]
     cases.append(("pendulum", pend, 32, max(10, args.periods // 2)))
+    if args.no_period:
+        cases = []
     for name, m, batch, periods in cases:
         for grad in (False, True):
             eager, _ = period_times(m, batch, periods, grad, compiled=False)
@@ -206,14 +209,15 @@ def main() -> None:
             )
     if args.device != "cpu":
         return
-    print("\n## Where an eager forward period's time goes (car, batch 256, no gradients)\n")
-    s = shares(car, 256, args.periods)
-    print("| towers | QP | integrator | rest | ms per period |")
-    print("|---|---|---|---|---|")
-    print(
-        f"| {100 * s['towers']:.0f} % | {100 * s['QP']:.0f} % | {100 * s['integrator']:.0f} % | "
-        f"{100 * s['rest']:.0f} % | {s['ms_per_period']:.2f} |"
-    )
+    if not args.no_period:
+        print("\n## Where an eager forward period's time goes (car, batch 256, no gradients)\n")
+        s = shares(car, 256, args.periods)
+        print("| towers | QP | integrator | rest | ms per period |")
+        print("|---|---|---|---|---|")
+        print(
+            f"| {100 * s['towers']:.0f} % | {100 * s['QP']:.0f} % | {100 * s['integrator']:.0f} % | "
+            f"{100 * s['rest']:.0f} % | {s['ms_per_period']:.2f} |"
+        )
     if not args.no_qp:
         real_qp_table(car)
     if args.memory:
@@ -237,13 +241,16 @@ def real_qp_table(car: SafetyLearner) -> None:
     layer = car.layer
     layer.prepare_traced(car.experiment.x0[None])
     table = layer._tables[(False, "cpu")]
-    Q_inv = torch.linalg.inv(inputs[0][0][0])  # every captured QP has the same objective, H = diag(Q, p s²)
+    for Q, *_ in inputs:  # the car's objective is diagonal, H = diag(Q, p s²): its inverse is elementwise
+        assert torch.equal(Q, torch.diag_embed(torch.diagonal(Q, dim1=-2, dim2=-1)))
 
     def exact(Q, q, G, h):
         return qp.solve(Q, q, G, h, backend="exact").z
 
     def fixed(Q, q, G, h):
-        return qp_exact.solve_fixed(qp_common.Problem(Q.expand(q.shape[0], -1, -1), q, G, h), table, Q_inv).z
+        Q = Q.expand(q.shape[0], -1, -1)
+        Q_inv = torch.diag_embed(1.0 / torch.diagonal(Q, dim1=-2, dim2=-1))
+        return qp_exact.solve_fixed(qp_common.Problem(Q, q, G, h), table, Q_inv).z
 
     fixed_compiled = torch.compile(fixed, dynamic=False)
 

@@ -380,6 +380,8 @@ class SafetyLearner(pl.LightningModule):
         writer = _tensorboard(self)
         if writer is not None and self.trainer.is_global_zero:
             for name, p in self.layer.named_parameters():
+                if p.numel() == 0:  # a relative-degree-1 Lyapunov tower has no weights υ_i
+                    continue
                 values = p.detach().exp() if "log_" in name else p.detach()
                 writer.add_histogram(
                     f"gains/{name.replace('log_', '')}", values.flatten().cpu(), self.global_step

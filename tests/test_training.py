@@ -513,3 +513,52 @@ def test_unknown_key_inside_the_layer_section_is_named(tmp_path):
     with pytest.raises(ValueError, match="lyapunov tower has unknown key 'upsilonn'"):
         SafetyLearner(**config["model"])
     assert TEST_EPISODES > 0
+
+
+def test_fit_with_a_relative_degree_one_lyapunov_tower_exports_a_layer(tmp_path):
+    """A Lyapunov tower of r_l = 1 has no weights υ_i: its empty `log_weights` must not reach TensorBoard's
+    histogram (which raised "The input has no element" after step 1), and the fit must end with a layer."""
+    config = {
+        "seed_everything": 0,
+        "trainer": {
+            "max_steps": 2,
+            "val_check_interval": 2,
+            "check_val_every_n_epoch": None,
+            "num_sanity_val_steps": 0,
+            "log_every_n_steps": 1,
+            "enable_progress_bar": False,
+            "enable_model_summary": False,
+        },
+        "model": {
+            "layer": {
+                "system": {"class": "ChainOfIntegrators", "kwargs": {"order": 2, "sigma": 0.1}},
+                "barriers": [
+                    {
+                        "function": {
+                            "class": "Ball",
+                            "kwargs": {"center": [-3.0], "radius": 0.5, "dims": [0], "safe": "outside"},
+                        },
+                        "relative_degree": 2,
+                    }
+                ],
+                "lyapunov": {
+                    "function": {
+                        "class": "QuadraticLyapunov",
+                        "kwargs": {"goal": [1.0, 0.0], "dims": [0, 1]},
+                    },
+                    "relative_degree": 1,
+                },
+                "u_lo": [-2.0],
+                "u_hi": [2.0],
+            },
+            "task": {"target": [1.0], "dims": [0], "tolerance": 0.2},
+            "x0": [0.0, 0.2],
+            "T": 0.5,
+            "dt": 0.05,
+        },
+        "data": {"batch_size": 2, "train_episodes": 4, "val_episodes": 2, "test_episodes": 4},
+    }
+    path = tmp_path / "chain_rl1.yaml"
+    path.write_text(yaml.safe_dump(config))
+    train.main(["fit", "--config", str(path), "--trainer.default_root_dir", str(tmp_path)])
+    assert (tmp_path / "checkpoints" / "safety_layer.pt").is_file()
