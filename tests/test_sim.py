@@ -90,3 +90,31 @@ def test_simulate_validates_inputs():
         simulate(system, zero_control, torch.zeros(3, 1, dtype=D), 1.0, 0.1)
     with pytest.raises(ValueError, match="dt must be a float > 0"):
         simulate(system, zero_control, torch.zeros(3, 2, dtype=D), 1.0, 0.0)
+
+
+def test_at_the_goal_at_T_counts_who_arrived_and_stayed():
+    """Three noiseless first-order integrators under constant controls from 0 toward a goal at 1 (tolerance
+    0.2): one stops at 1 (reached, and there at T), one passes through it and goes on to 2 (reached, not
+    there at T), one stops short at 0.5 (neither)."""
+    from hdsc_torch.evaluation import closed_loop_metrics
+    from hdsc_torch.task import Goal
+
+    system = ChainOfIntegrators(1, sigma=0.0)
+    speeds = torch.tensor([[1.0], [2.0], [0.5]], dtype=D)
+
+    def controller(x):  # move at the given speed for the first second, then stop
+        return torch.where(x.new_tensor(float(controller.t)) < 1.0 - 1e-9, speeds, torch.zeros_like(speeds))
+
+    controller.t = 0.0
+
+    def ticking(x):
+        u = controller(x)
+        controller.t += 0.1
+        return u
+
+    roll = simulate(system, ticking, torch.zeros(3, 1, dtype=D), 2.0, 0.1)
+    m = closed_loop_metrics(roll, Goal(target=(1.0,), dims=(0,), tolerance=0.2))
+    assert roll.x[-1, :, 0].tolist() == pytest.approx([1.0, 2.0, 0.5])
+    assert m["goal_reached"]["count"] == 2
+    assert m["at_goal_at_T"]["count"] == 1
+    assert m["at_goal_at_T"]["ci95"][0] <= 1 / 3 <= m["at_goal_at_T"]["ci95"][1]
