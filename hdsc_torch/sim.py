@@ -196,7 +196,7 @@ def simulate(
     for k0 in range(0, steps, window):
         if options.truncate_every and k0 and k0 % options.truncate_every == 0:
             x = x.detach()
-        if compile and gradients is not None and not x.requires_grad:
+        if compile and gradients is not None and torch.is_grad_enabled() and not x.requires_grad:
             # a state that requires grad, as every later one does: one compiled program, not two
             x = x.detach().requires_grad_(True)
         count = min(window, steps - k0)
