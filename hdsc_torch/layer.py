@@ -279,6 +279,10 @@ class SafetyLayer(nn.Module):
         problem, solved for the whole batch and kept where it is needed (`solve` re-solves those samples
         only). `x` must be finite (B, n) and `prepare_traced(x)` must have returned True.
         """
+        if (False, str(x.device)) not in self._tables:
+            raise ValueError(
+                f"solve_traced needs prepare_traced(x) first (on device {x.device}), and it must return True"
+            )
         out_dtype = x.dtype if u_ref is None else u_ref.dtype
         u_ref = (
             x.new_zeros(x.shape[0], self.system.control_dim, dtype=torch.float64) if u_ref is None else u_ref

@@ -140,6 +140,9 @@ def test_prepare_traced_refuses_what_cannot_be_compiled():
     layer = m.layer
     x = m.experiment.x0[None]
     assert layer.prepare_traced(x)
+    fresh = SafetyLayer.from_config(layer.config())
+    with pytest.raises(ValueError, match="prepare_traced"):
+        fresh.solve_traced(x)
     strict = SafetyLayer.from_config({**layer.config(), "mode": "strict"})
     assert not strict.prepare_traced(x)
     with pytest.warns(UserWarning, match="cannot be traced"):
