@@ -1,9 +1,13 @@
 """Plain-data descriptions of the user-extensible classes, and the check of option strings.
 
-Each system, state function or class-K family is described as `{"class": name, "kwargs": {...}}`: its
-constructor's keyword arguments, read back from the attributes of the same names. Classes register
-themselves by name when defined, so a description is rebuilt without executing code from the data (a user
-class must be imported first).
+Each system, state function, class-K family or nominal controller is described as
+`{"class": name, "kwargs": {...}}`: its constructor's keyword arguments, read back from the attributes of
+the same names. Classes register themselves by qualified name (`module.QualName`) when defined. A config
+may name a class by its import path (its module is then imported) or, where unambiguous, by its bare name;
+a layer file records qualified names and is rebuilt under `no_imports`, from classes already defined, so
+that loading a file never runs code (`Registry`).
+
+`ConfigError` is the error of a config value, an option or an input file that is not allowed.
 
 Option strings (`"barrier"`/`"lyapunov"`, `"exact"`/`"qpth"`, `"elastic"`/`"strict"`, …) are `Literal`
 aliases next to the code they select; `check_option` is the one place that checks a value against one.
@@ -11,10 +15,24 @@ aliases next to the code they select; `check_option` is the one place that check
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
+import importlib
 import inspect
+import math
+import os
+import sys
+from collections.abc import Iterator
+from pathlib import Path
 from typing import Any, ClassVar, get_args
 
 import torch
+import yaml
+
+
+class ConfigError(ValueError):
+    """A config value, a command-line option or an input file is not what is allowed: the message names the
+    key and what is expected. The command line prints it as one line, without a traceback (`--debug`)."""
 
 
 def check_option(name: str, value: Any, options: Any) -> None:
@@ -22,7 +40,7 @@ def check_option(name: str, value: Any, options: Any) -> None:
     allowed = get_args(options)
     if value not in allowed:
         listed = " or ".join(repr(a) for a in allowed)
-        raise ValueError(f"{name} must be {listed}, got {value!r}")
+        raise ConfigError(f"{name} must be {listed}, got {value!r}")
 
 
 def check_keys(
@@ -33,13 +51,13 @@ def check_keys(
     A misspelt key (`trajectoriess: 5`) is an error that names it, never silently ignored.
     """
     if not isinstance(config, dict):
-        raise ValueError(f"{what} must be a mapping, got {type(config).__name__}")
+        raise ConfigError(f"{what} must be a mapping, got {type(config).__name__}")
     unknown = sorted(set(config) - set(known))
     if unknown:
-        raise ValueError(f"{what} has unknown key {unknown[0]!r}; the keys are {sorted(known)}")
+        raise ConfigError(f"{what} has unknown key {unknown[0]!r}; the keys are {sorted(known)}")
     missing = [k for k in required if k not in config]
     if missing:
-        raise ValueError(f"{what} must have the key {missing[0]!r}")
+        raise ConfigError(f"{what} must have the key {missing[0]!r}")
 
 
 def init_kwargs(obj: Any) -> dict[str, Any]:
@@ -65,40 +83,164 @@ def _plain(value: Any) -> Any:
     return value
 
 
+#: whether `Registry.build` may import the module that a qualified class name names (`no_imports`)
+_IMPORTS_ALLOWED: contextvars.ContextVar[bool] = contextvars.ContextVar("hdsc_imports", default=True)
+#: directories searched, after `sys.path`, for a module a config names (`add_search_path`)
+_SEARCH_PATH: list[str] = []
+
+
+@contextlib.contextmanager
+def no_imports() -> Iterator[None]:
+    """Within this block `Registry.build` resolves only classes that are already defined: a name whose
+    module is not imported is an error, and no module is imported (loading a file never runs code)."""
+    token = _IMPORTS_ALLOWED.set(False)
+    try:
+        yield
+    finally:
+        _IMPORTS_ALLOWED.reset(token)
+
+
+def add_search_path(directory: str | os.PathLike) -> None:
+    """Also look for the modules a config names in `directory` (the CLI adds the config file's directory
+    and the working directory), after `sys.path`."""
+    d = str(Path(directory).resolve())
+    if d not in _SEARCH_PATH:
+        _SEARCH_PATH.append(d)
+
+
+def qualified_name(cls: type) -> str:
+    """`module.QualName` of a class: the name a config or a layer file records."""
+    return f"{cls.__module__}.{cls.__qualname__}"
+
+
 class Registry:
-    """Classes of one kind by name; `build` rebuilds an instance from its description."""
+    """The classes of one family (systems, state functions, class-K families, nominal controllers), keyed by
+    qualified name; `build` rebuilds an instance from its description `{"class": name, "kwargs": {...}}`.
+
+    A name is resolved as follows:
+    - a qualified name (`my_module.MySystem`, `hdsc_torch.systems.unicycle.Unicycle`) is the class of that
+      module and name. If it is not defined yet, its module is imported (from `sys.path`, then
+      `add_search_path`'s directories), except under `no_imports`, where it is an error;
+    - a bare name (`Unicycle`, `MySystem`) is the one defined class of the family with that name. Two
+      such classes in different modules make it an error that names both: use a qualified name.
+
+    Defining a class again under the same qualified name (re-running a notebook cell, reloading a module)
+    replaces it, as Python rebinds the name.
+    """
 
     def __init__(self, kind: str):
         self.kind = kind
         self._classes: dict[str, type] = {}
 
     def register(self, cls: type) -> None:
-        self._classes[cls.__name__] = cls
+        self._classes[qualified_name(cls)] = cls
+
+    def names(self) -> list[str]:
+        """The bare names of the classes defined so far, sorted (for messages)."""
+        return sorted({cls.__name__ for cls in self._classes.values()})
+
+    def resolve(self, name: Any) -> type:
+        """The class a config's `class` entry names (see the class docstring), or a ConfigError."""
+        if not isinstance(name, str) or not name:
+            raise ConfigError(f"{self.kind}: 'class' must be a class name, got {name!r}")
+        if "." not in name:
+            matches = sorted(
+                (q for q, c in self._classes.items() if c.__name__ == name), key=lambda q: q.lower()
+            )
+            if not matches:
+                raise ConfigError(
+                    f"{self.kind} {name!r} is not defined; the defined ones are {self.names()}. A class of "
+                    "your own is named by its import path, e.g. 'my_module.MySystem'"
+                )
+            if len(matches) > 1:
+                raise ConfigError(
+                    f"{self.kind} name {name!r} is ambiguous: it is defined as {' and as '.join(matches)}; "
+                    "name it by its qualified name"
+                )
+            return self._classes[matches[0]]
+        if name in self._classes:
+            return self._classes[name]
+        module = name.rsplit(".", 1)[0]
+        if not _IMPORTS_ALLOWED.get():
+            raise ConfigError(
+                f"{self.kind} {name!r} is not defined, and its module {module!r} is not imported: import it "
+                "before loading (or pass it in modules=[...]); a file never imports a module itself"
+            )
+        _import(self.kind, name)
+        if name not in self._classes:
+            raise ConfigError(
+                f"{self.kind} {name!r}: module {module!r} was imported but defines no {self.kind} of that "
+                f"name (a {self.kind} subclasses the family's base class)"
+            )
+        return self._classes[name]
 
     def build(self, config: dict[str, Any], **extra: Any) -> Any:
         check_keys(self.kind, config, {"class", "kwargs"}, required=("class",))
+        cls = self.resolve(config["class"])
         name = config["class"]
-        if name not in self._classes:
-            raise ValueError(
-                f"{self.kind} must be one of {sorted(self._classes)}, got {name!r} "
-                "(import the module that defines a user class before loading)"
-            )
         kwargs = config.get("kwargs") or {}
         if not isinstance(kwargs, dict):
-            raise ValueError(f"{self.kind} {name}: kwargs must be a mapping, got {type(kwargs).__name__}")
-        cls = self._classes[name]
+            raise ConfigError(f"{self.kind} {name}: kwargs must be a mapping, got {type(kwargs).__name__}")
+        _check_finite(f"{self.kind} {name} kwargs", kwargs)
         params = inspect.signature(cls.__init__).parameters
         if not any(p.kind is p.VAR_KEYWORD for p in params.values()):
             known = {k for k in params if k != "self"} - set(extra)
             check_keys(f"{self.kind} {name} kwargs", kwargs, known)
         kwargs = {k: tuple(v) if isinstance(v, list) else v for k, v in kwargs.items()}
-        return cls(**kwargs, **extra)
+        try:
+            return cls(**kwargs, **extra)
+        except ConfigError:
+            raise
+        except (ValueError, TypeError) as err:
+            raise ConfigError(f"{self.kind} {name}: {err}") from err
+
+
+def _import(kind: str, name: str) -> None:
+    """Import the module of the qualified class name `name` (the longest importable prefix)."""
+    parts = name.split(".")
+    for cut in range(len(parts) - 1, 0, -1):
+        module = ".".join(parts[:cut])
+        try:
+            with _search_path():
+                importlib.import_module(module)
+            return
+        except ModuleNotFoundError as err:
+            if err.name is None or not module.startswith(err.name):
+                raise  # the module exists, and an import inside it failed: the user's error, shown as is
+    raise ConfigError(
+        f"{kind} {name!r}: no module {'.'.join(parts[:-1])!r} on the Python path or in {_SEARCH_PATH or '[]'}"
+    )
+
+
+@contextlib.contextmanager
+def _search_path() -> Iterator[None]:
+    added = [d for d in _SEARCH_PATH if d not in sys.path]
+    sys.path.extend(added)
+    try:
+        yield
+    finally:
+        for d in added:
+            if d in sys.path:
+                sys.path.remove(d)
+
+
+def _check_finite(what: str, value: Any, path: str = "") -> None:
+    """A NaN or infinite float anywhere in a description is an error that names it (σ = NaN would otherwise
+    surface as ψ_1 = nan)."""
+    if isinstance(value, dict):
+        for k, v in value.items():
+            _check_finite(what, v, f"{path}.{k}" if path else str(k))
+    elif isinstance(value, list | tuple):
+        for i, v in enumerate(value):
+            _check_finite(what, v, f"{path}[{i}]")
+    elif isinstance(value, float) and not math.isfinite(value):
+        raise ConfigError(f"{what}: {path} must be finite, got {value!r}")
 
 
 class Described:
-    """Mixin of the user-extensible classes: every subclass registers by name in its family's `_registry`
-    (the class that sets `_registry` is the family's base and is not registered), and `config` describes an
-    instance as `{"class": name, "kwargs": init_kwargs(self)}`."""
+    """Mixin of the user-extensible classes: every subclass registers by qualified name in its family's
+    `_registry` (the class that sets `_registry` is the family's base and is not registered), and `config`
+    describes an instance as `{"class": qualified name, "kwargs": init_kwargs(self)}`."""
 
     _registry: ClassVar[Registry]
 
@@ -108,4 +250,64 @@ class Described:
             cls._registry.register(cls)
 
     def config(self) -> dict[str, Any]:
-        return {"class": type(self).__name__, "kwargs": init_kwargs(self)}
+        return {"class": qualified_name(type(self)), "kwargs": init_kwargs(self)}
+
+
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """yaml's safe loader, except that a key given twice in one mapping is an error (PyYAML keeps the
+    last one silently)."""
+
+    def construct_mapping(self, node: yaml.MappingNode, deep: bool = False) -> dict[Any, Any]:
+        seen: dict[Any, Any] = {}
+        for key_node, _ in node.value:
+            key = self.construct_object(key_node, deep=deep)
+            if key in seen:
+                line = key_node.start_mark.line + 1
+                raise ConfigError(
+                    f"{self.name}: line {line}: the key {key!r} is given twice in one mapping "
+                    f"(first on line {seen[key]})"
+                )
+            seen[key] = key_node.start_mark.line + 1
+        return super().construct_mapping(node, deep=deep)
+
+
+def read_yaml(path: str | os.PathLike) -> Any:
+    """The YAML document in the file `path` (safe loading; duplicate keys are a ConfigError)."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"config file not found: {path}")
+    try:
+        with path.open() as fh:
+            return yaml.load(fh, Loader=_UniqueKeyLoader)  # a SafeLoader subclass: no objects built
+    except yaml.YAMLError as err:
+        raise ConfigError(f"{path} is not valid YAML: {err}") from None
+
+
+def check_floats(key: str, value: Any, size: int) -> list[float]:
+    """`value` as a list of `size` finite floats, or a ValueError naming `key`."""
+    if not isinstance(value, list | tuple) or len(value) != size:
+        raise ConfigError(f"{key} must be a list of {size} floats (the state dimension), got {value!r}")
+    out = []
+    for v in value:
+        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+            raise ConfigError(f"{key} must be a list of {size} finite floats, got {value!r}")
+        out.append(float(v))
+    return out
+
+
+def check_positive(key: str, value: Any) -> float:
+    """`value` as a finite float > 0, or a ValueError naming `key`."""
+    if (
+        isinstance(value, bool)
+        or not isinstance(value, int | float)
+        or not (math.isfinite(value) and value > 0)
+    ):
+        raise ConfigError(f"{key} must be a finite float > 0, got {value!r}")
+    return float(value)
+
+
+def check_count(key: str, value: Any, minimum: int = 1) -> int:
+    """`value` as an int ≥ `minimum`, or a ValueError naming `key`."""
+    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+        raise ConfigError(f"{key} must be an int >= {minimum}, got {value!r}")
+    return value

@@ -21,7 +21,7 @@ from typing import Any, ClassVar
 import torch
 from torch import nn
 
-from hdsc_torch._config import Described, Registry
+from hdsc_torch._config import Described, Registry, qualified_name
 
 _FAMILIES = Registry("class-K family")
 
@@ -71,7 +71,7 @@ class ClassK(Described, nn.Module):
 
     def config(self) -> dict[str, Any]:
         return {
-            "class": type(self).__name__,
+            "class": qualified_name(type(self)),
             "kwargs": {k: float(v.detach()) for k, v in self.gains().items()},
         }
 

@@ -10,18 +10,50 @@ It rolls out `--trajectories` held-out test episodes (default `data.test_episode
 x0, each with its own Brownian path) and prints safety and task figures side by side; `--output` (default
 `runs/<config stem>/evaluate`) receives metrics.json, safety_layer.pt, trajectories.png and TensorBoard
 events. `--set KEY=VALUE` changes a config entry by its dotted path (VALUE is YAML; repeatable).
+
+Violations are always counted against the config's barriers (the world's obstacles), also with `--layer`:
+a layer for another system is an error, and one whose barriers or model constants differ from the
+config's is evaluated with a warning that says so. metrics.json records which barriers were counted.
 """
 
 from __future__ import annotations
 
 import argparse
+import warnings
 from pathlib import Path
 from typing import Any
 
 import yaml
 
+from hdsc_torch._config import ConfigError
 from hdsc_torch.experiment import Experiment, load_config, set_dotted, summary, write_outputs
-from hdsc_torch.layer import load_safety_layer
+from hdsc_torch.layer import SafetyLayer, load_safety_layer
+
+
+def _check_same_world(path: Path, layer: SafetyLayer, world: SafetyLayer) -> None:
+    """A layer file evaluated in a config's world: the same system class (else a ConfigError), and a
+    warning where its model's constants or its barriers differ from the config's (violations are counted
+    against the config's barriers, the world's obstacles; the layer still acts on its own model)."""
+    mine, theirs = layer.system.config(), world.system.config()
+    if mine["class"] != theirs["class"]:
+        raise ConfigError(
+            f"--layer {path} is a layer for the system {mine['class']}, but the config's system is "
+            f"{theirs['class']}: evaluate it with a config of its own system"
+        )
+    if mine != theirs:
+        warnings.warn(
+            f"--layer {path}: its system's constants {mine['kwargs']} differ from the config's "
+            f"{theirs['kwargs']}; the closed loop runs the layer's model",
+            stacklevel=2,
+        )
+    ours = [t.function.config() for t in layer.barriers]
+    config_barriers = [t.function.config() for t in world.barriers]
+    if ours != config_barriers:
+        warnings.warn(
+            f"--layer {path}: its {len(ours)} barrier function(s) differ from the config's "
+            f"{len(config_barriers)}; violations are counted against the config's barriers",
+            stacklevel=2,
+        )
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
@@ -42,11 +74,22 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         if not sep:
             parser.error(f"--set must be KEY=VALUE, got {item!r}")
         set_dotted(config, key, yaml.safe_load(value))
-    layer = None if args.layer is None else load_safety_layer(args.layer)
-    experiment = Experiment.from_config(config, layer)
+    world = Experiment.from_config(config)
+    monitor = [t.function for t in world.layer.barriers]
+    if args.layer is None:
+        experiment = world
+    else:
+        layer = load_safety_layer(args.layer)
+        _check_same_world(args.layer, layer, world.layer)
+        experiment = Experiment.from_config(config, layer)
     n = args.trajectories or (config.get("data") or {}).get("test_episodes", 1000)
-    roll, metrics = experiment.held_out(n, progress=None)
-    metrics = {"name": args.config.stem, **metrics}
+    roll, metrics = experiment.held_out(n, progress=None, monitor=monitor)
+    metrics = {
+        "name": args.config.stem,
+        "layer": str(args.layer) if args.layer else "the config's",
+        "violations_counted_against": [f.config() for f in monitor],
+        **metrics,
+    }
     output = args.output or Path("runs") / args.config.stem / "evaluate"
     write_outputs(output, experiment, roll, metrics)
     print(summary(metrics))

@@ -29,10 +29,16 @@ from pathlib import Path
 from typing import Any
 
 import torch
-import yaml
 from torch import nn
 
-from hdsc_torch._config import check_keys
+from hdsc_torch._config import (
+    ConfigError,
+    check_count,
+    check_floats,
+    check_keys,
+    check_positive,
+    read_yaml,
+)
 from hdsc_torch._io import write_atomic, write_text_atomic
 from hdsc_torch.controllers import build_controller
 from hdsc_torch.evaluation import closed_loop_metrics
@@ -65,11 +71,10 @@ _SECTIONS = {"seed_everything", "trainer", "model", "data", "optimizer", "lr_sch
 
 def load_config(path: str | os.PathLike) -> dict[str, Any]:
     """Read a YAML config (the LightningCLI sections `seed_everything`, `trainer`, `model`, `data`)."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"config file not found: {path}")
-    with path.open() as fh:
-        config = yaml.safe_load(fh)
+    config = read_yaml(path)
+    if not isinstance(config, dict):
+        shown = "empty" if config is None else f"a {type(config).__name__}"
+        raise ConfigError(f"{path} must hold a mapping of the sections {sorted(_SECTIONS)}; it is {shown}")
     check_keys(f"{path}", config, _SECTIONS, required=("model",))
     return config
 
@@ -167,7 +172,7 @@ class Experiment(nn.Module):
         )
         self.register_buffer("x0_spread", spread_t)
         self.T, self.dt = check_positive("model.T", T), check_positive("model.dt", dt)
-        self.periods = round(self.T / self.dt)
+        self.periods = periods("model.T", self.T, self.dt)
         spec = integrator or {}
         check_keys("model.integrator", spec, {"method", "substeps"})
         self.integrator = Integrator.for_system(system, self.dt, spec.get("method"), spec.get("substeps"))
@@ -177,9 +182,12 @@ class Experiment(nn.Module):
         self.policy = None
         if policy is not None:
             check_keys("model.policy", policy, {"hidden"})
-            self.policy = Policy(
-                system.state_dim, self.layer.u_lo, self.layer.u_hi, policy.get("hidden", (64, 64))
-            )
+            hidden = policy.get("hidden", (64, 64))
+            if not isinstance(hidden, list | tuple) or not all(
+                isinstance(h, int) and not isinstance(h, bool) and h >= 1 for h in hidden
+            ):
+                raise ConfigError(f"model.policy.hidden must be a list of layer sizes >= 1, got {hidden!r}")
+            self.policy = Policy(system.state_dim, self.layer.u_lo, self.layer.u_hi, hidden)
         self.seed = check_count("seed", seed, minimum=0)
         self._warned_eager = False
         try:
@@ -207,7 +215,7 @@ class Experiment(nn.Module):
     def set_horizon(self, T: float) -> None:
         """Run this closed loop over the horizon T (s) from now on (a policy trained on a shorter one)."""
         self.T = check_positive("T", T)
-        self.periods = round(self.T / self.dt)
+        self.periods = periods("T", self.T, self.dt)
 
     # -- the closed loop ------------------------------------------------------------------------------
     def reference(self, x: torch.Tensor) -> torch.Tensor | None:
@@ -332,6 +340,23 @@ class Experiment(nn.Module):
         return roll, metrics
 
 
+#: how far T/dt may be from a whole number of periods, relative to it (round-off of decimal T and dt)
+PERIODS_RTOL = 1e-9
+
+
+def periods(key: str, T: float, dt: float) -> int:
+    """The number of control periods T/dt, which must be a whole number ≥ 1 (to `PERIODS_RTOL`): a horizon
+    is never shortened or lengthened silently (dt = 0.3 with T = 1 would run 0.9 s)."""
+    ratio = T / dt
+    whole = round(ratio)
+    if whole < 1 or abs(ratio - whole) > PERIODS_RTOL * ratio:
+        raise ConfigError(
+            f"model.dt ({dt}) must divide {key} ({T}) into a whole number >= 1 of control periods; "
+            f"{key}/dt = {ratio:.6g}"
+        )
+    return whole
+
+
 def merge_rollouts(rollouts: list[Rollout]) -> Rollout:
     """Concatenate rollouts of the same horizon along the batch."""
     r0 = rollouts[0]
@@ -424,33 +449,3 @@ def _scalars(metrics: dict[str, Any], prefix: str = ""):
             continue
         elif isinstance(value, int | float) and math.isfinite(value):
             yield f"{prefix}{key}", value
-
-
-def check_floats(key: str, value: Any, size: int) -> list[float]:
-    """`value` as a list of `size` finite floats, or a ValueError naming `key`."""
-    if not isinstance(value, list | tuple) or len(value) != size:
-        raise ValueError(f"{key} must be a list of {size} floats (the state dimension), got {value!r}")
-    out = []
-    for v in value:
-        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
-            raise ValueError(f"{key} must be a list of {size} finite floats, got {value!r}")
-        out.append(float(v))
-    return out
-
-
-def check_positive(key: str, value: Any) -> float:
-    """`value` as a finite float > 0, or a ValueError naming `key`."""
-    if (
-        isinstance(value, bool)
-        or not isinstance(value, int | float)
-        or not (math.isfinite(value) and value > 0)
-    ):
-        raise ValueError(f"{key} must be a finite float > 0, got {value!r}")
-    return float(value)
-
-
-def check_count(key: str, value: Any, minimum: int = 1) -> int:
-    """`value` as an int ≥ `minimum`, or a ValueError naming `key`."""
-    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
-        raise ValueError(f"{key} must be an int >= {minimum}, got {value!r}")
-    return value

@@ -53,17 +53,10 @@ import pytorch_lightning as pl
 import torch
 from pytorch_lightning.plugins.io import TorchCheckpointIO
 
-from hdsc_torch._config import check_option
+from hdsc_torch._config import ConfigError, check_count, check_option, check_positive
 from hdsc_torch._io import write_atomic, write_text_atomic
 from hdsc_torch.evaluation import closed_loop_metrics
-from hdsc_torch.experiment import (
-    TEST_EPISODES,
-    VAL_EPISODES,
-    Experiment,
-    check_count,
-    check_positive,
-    merge_rollouts,
-)
+from hdsc_torch.experiment import TEST_EPISODES, VAL_EPISODES, Experiment, merge_rollouts
 from hdsc_torch.sim import Backprop, Rollout
 
 __all__ = [
@@ -73,7 +66,15 @@ __all__ = [
     "LastCheckpoint",
     "LayerExport",
     "SafetyLearner",
+    "TrainingStoppedError",
 ]
+
+
+class TrainingStoppedError(RuntimeError):
+    """Training cannot make progress: `max_skipped_steps` consecutive steps had a non-finite gradient or
+    would have made a parameter non-finite. The message names the non-finite terms; the checkpoint
+    `last.ckpt` (the state before those steps) was written first."""
+
 
 #: default weights of the loss terms (module docstring); safety dominates the task
 LOSS_WEIGHTS = {
@@ -86,6 +87,28 @@ LOSS_WEIGHTS = {
     "recovery": 10.0,
     "slack": 0.1,
 }
+
+
+def loss_weights(loss: dict[str, Any] | None) -> dict[str, float]:
+    """`LOSS_WEIGHTS` overridden key by key by `loss`; each weight a finite float ≥ 0 (a NaN weight makes
+    every gradient NaN, a negative one rewards what it should penalise)."""
+    if loss is None:
+        loss = {}
+    if not isinstance(loss, dict):
+        raise ConfigError(f"model.loss must be a mapping of loss weights, got {type(loss).__name__}")
+    out = dict(LOSS_WEIGHTS)
+    for key, value in loss.items():
+        if key not in LOSS_WEIGHTS:
+            raise ConfigError(f"model.loss has unknown key {key!r}; the keys are {sorted(LOSS_WEIGHTS)}")
+        if (
+            isinstance(value, bool)
+            or not isinstance(value, int | float)
+            or not math.isfinite(value)
+            or value < 0
+        ):
+            raise ConfigError(f"model.loss.{key} must be a finite float >= 0, got {value!r}")
+        out[key] = float(value)
+    return out
 
 
 class SafetyLearner(pl.LightningModule):
@@ -120,6 +143,9 @@ class SafetyLearner(pl.LightningModule):
         figure_trajectories: how many validation trajectories the TensorBoard figures draw.
         compile: run each closed-loop period as one compiled program (`hdsc_torch.sim`, compiled
             periods; `Experiment`).
+        max_skipped_steps: stop with `TrainingStoppedError` (after writing `last.ckpt`) once this many
+            consecutive steps were skipped (a non-finite gradient, or a step that would make a parameter
+            non-finite); skipped steps do not count toward `trainer.max_steps`.
     """
 
     def __init__(
@@ -146,6 +172,7 @@ class SafetyLearner(pl.LightningModule):
         seed: int = 0,
         figure_trajectories: int = 7,
         compile: bool = False,
+        max_skipped_steps: int = 3,
     ):
         super().__init__()
         self.save_hyperparameters()
@@ -160,12 +187,7 @@ class SafetyLearner(pl.LightningModule):
             )
         self.train_layer = bool(train_layer)
         self.layer.requires_grad_(self.train_layer)
-        unknown = sorted(set(loss or {}) - set(LOSS_WEIGHTS))
-        if unknown:
-            raise ValueError(
-                f"model.loss has unknown key {unknown[0]!r}; the keys are {sorted(LOSS_WEIGHTS)}"
-            )
-        self.weights = {**LOSS_WEIGHTS, **(loss or {})}
+        self.weights = loss_weights(loss)
         self.barrier_margin = check_positive("model.barrier_margin", barrier_margin)
         self.lr, self.policy_lr = check_positive("model.lr", lr), check_positive("model.policy_lr", policy_lr)
         self.grad_clip = check_positive("model.grad_clip", grad_clip)
@@ -181,6 +203,9 @@ class SafetyLearner(pl.LightningModule):
             raise ValueError(f"model.causal_safety must be true or false, got {causal_safety!r}")
         self.causal_safety = causal_safety
         self.figure_trajectories = check_count("model.figure_trajectories", figure_trajectories)
+        self.max_skipped_steps = check_count("model.max_skipped_steps", max_skipped_steps)
+        self._skipped_in_a_row = 0
+        self._skipped_total = 0
         self._noise_fingerprint: float | None = None
 
     def rollout(
@@ -305,27 +330,103 @@ class SafetyLearner(pl.LightningModule):
         terms = self.loss_terms(traj)
         opt.zero_grad()
         self.manual_backward(terms["total"])
-        params = [p for group in opt.param_groups for p in group["params"]]
-        grads = [p.grad for p in params if p.grad is not None]
-        nonfinite = sum(int((~torch.isfinite(g)).sum()) for g in grads)
-        flag = torch.tensor(float(nonfinite > 0), device=self.device)
-        flag = self.trainer.strategy.reduce(flag, reduce_op="max")  # every rank skips alike
-        norm = (
-            torch.nn.utils.clip_grad_norm_(params, self.grad_clip)
-            if nonfinite == 0
-            else torch.tensor(math.inf)
-        )
-        if float(flag) == 0.0:
+        named = [(n, p) for n, p in self.named_parameters() if p.grad is not None]
+        bad = [n for n, p in named if not bool(torch.isfinite(p.grad).all())]
+        nonfinite = sum(int((~torch.isfinite(p.grad)).sum()) for _, p in named)
+        params = [p for _, p in named]
+        norm = torch.nn.utils.clip_grad_norm_(params, self.grad_clip) if not bad else torch.tensor(math.inf)
+        overflowed: list[str] = []
+        if not self._all_ranks(bool(bad)):
+            before = [p.detach().clone() for p in params]
             opt.step()
+            overflowed = [n for n, p in self.named_parameters() if not self._finite_value(n, p)]
+            if self._all_ranks(bool(overflowed)):  # the step itself made a gain non-finite: undo it
+                with torch.no_grad():
+                    for p, old in zip(params, before, strict=True):
+                        p.copy_(old)
+                skipped = True
+            else:
+                skipped = False
         else:
             opt.zero_grad()
+            skipped = True
         B = batch.shape[0]
         self.log_dict({f"train/{k}": v.detach() for k, v in terms.items()}, batch_size=B)
         self.log_dict({f"train/{k}": v for k, v in self.rates(traj).items()}, batch_size=B)
         self.log("train/grad_norm", float(norm), batch_size=B)
         self.log("train/nonfinite_grads", float(nonfinite), batch_size=B)
-        self.log("train/skipped_step", float(flag), batch_size=B)
+        self.log("train/skipped_step", float(skipped), batch_size=B)
+        self._skipped_total += int(skipped)
+        self.log("train/skipped_steps_total", float(self._skipped_total), batch_size=B)
+        self._skipped_in_a_row = self._skipped_in_a_row + 1 if skipped else 0
+        if self._skipped_in_a_row >= self.max_skipped_steps:
+            self._stop(terms, bad, overflowed)
         return terms["total"].detach()
+
+    def _all_ranks(self, flag: bool) -> bool:
+        """`flag` or-ed over the DDP ranks, so that every rank skips a step alike (never a hang)."""
+        value = torch.tensor(float(flag), device=self.device)
+        return float(self.trainer.strategy.reduce(value, reduce_op="max")) > 0
+
+    @staticmethod
+    def _finite_value(name: str, p: torch.Tensor) -> bool:
+        """Whether a parameter is finite as the model uses it (a log-gain through exp)."""
+        value = p.detach().exp() if "log_" in name else p.detach()
+        return bool(torch.isfinite(value).all())
+
+    def _stop(self, terms: dict[str, torch.Tensor], bad: list[str], overflowed: list[str]) -> None:
+        """Write last.ckpt (the state before the skipped steps) and raise `TrainingStoppedError`."""
+        callback = self.trainer.checkpoint_callback
+        where = "no checkpoint directory"
+        if callback is not None and callback.dirpath is not None:
+            path = Path(callback.dirpath) / "last.ckpt"
+            self.trainer.save_checkpoint(path)
+            where = f"the state before them is in {path}"
+        terms_bad = [k for k, v in terms.items() if not bool(torch.isfinite(v.detach()))]
+        weights_bad = [k for k, w in self.weights.items() if not math.isfinite(w)]
+        if overflowed:
+            cause = (
+                f"a step would have made {', '.join(overflowed)} non-finite (is model.lr = {self.lr} or "
+                f"model.policy_lr = {self.policy_lr} too large?)"
+            )
+        else:
+            cause = (
+                f"non-finite loss terms {terms_bad or 'none'}, non-finite gradients of {bad or 'none'}"
+                + (f", non-finite loss weights {weights_bad}" if weights_bad else "")
+            )
+        raise TrainingStoppedError(
+            f"training stopped at step {self.global_step}: {self._skipped_in_a_row} consecutive steps were "
+            f"skipped (model.max_skipped_steps = {self.max_skipped_steps}): {cause}; {where}"
+        )
+
+    def on_train_start(self) -> None:
+        """The configured learning rates, also after resuming (the optimizer state in a checkpoint carries
+        the rates it was made with; the config and the command line decide)."""
+        opt = self.optimizers()
+        optimizer = getattr(opt, "optimizer", opt)
+        rates = [self.lr] if self.train_layer else []
+        rates += [self.policy_lr] if self.policy is not None else []
+        for group, lr in zip(optimizer.param_groups, rates, strict=True):
+            group["lr"] = lr
+
+    def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        """Refuse a checkpoint whose parameters do not fit this model's structure, by name."""
+        theirs = checkpoint.get("state_dict")
+        if not isinstance(theirs, dict):
+            raise ConfigError("--ckpt_path: the checkpoint holds no state_dict (not a training checkpoint)")
+        ours = self.state_dict()
+        for key in sorted(set(ours) | set(theirs)):
+            if key not in theirs or key not in ours:
+                side = "this config has" if key in ours else "the checkpoint has"
+                raise ConfigError(
+                    f"--ckpt_path: the checkpoint does not fit the configured model: {side} {key!r} and the "
+                    "other does not (a different layer, barrier list or policy)"
+                )
+            if tuple(ours[key].shape) != tuple(theirs[key].shape):
+                raise ConfigError(
+                    f"--ckpt_path: the checkpoint does not fit the configured model: {key!r} has shape "
+                    f"{tuple(theirs[key].shape)} there and {tuple(ours[key].shape)} here"
+                )
 
     def on_train_batch_end(self, outputs, batch, batch_idx) -> None:
         self._log_gains()
@@ -453,14 +554,50 @@ class EpisodeData(pl.LightningDataModule):
         ids = torch.arange(start, start + count, dtype=torch.int64)
         return torch.utils.data.DataLoader(ids, batch_size=batch, shuffle=shuffle)
 
-    def train_dataloader(self):
-        return self._loader(0, self.train_episodes, self.batch_size, True)
+    def train_dataloader(self) -> EpisodeBatches:
+        seed = self.trainer.lightning_module.experiment.seed if self.trainer is not None else 0
+        return EpisodeBatches(self.train_episodes, self.batch_size, seed)
 
     def val_dataloader(self):
         return self._loader(VAL_EPISODES, self.val_episodes, self.eval_batch_size, False)
 
     def test_dataloader(self):
         return self._loader(TEST_EPISODES, self.test_episodes, self.eval_batch_size, False)
+
+
+class EpisodeBatches:
+    """The training episode ids, in batches: epoch e is a permutation of 0 … N − 1 drawn from a generator
+    seeded by (seed, e), cut into batches of `batch_size` (the last one shorter).
+
+    Stateful (`state_dict` / `load_state_dict`, which Lightning saves in a checkpoint): a run resumed from a
+    checkpoint trains on exactly the batches an uninterrupted run would, so that both end bit-identical.
+    The state counts the batches Lightning has taken (`consumed`), not those it has prefetched.
+    """
+
+    def __init__(self, episodes: int, batch_size: int, seed: int):
+        self.episodes, self.batch_size, self.seed = episodes, batch_size, seed
+        self.epoch, self.position = 0, 0
+
+    def __len__(self) -> int:
+        return math.ceil(self.episodes / self.batch_size)
+
+    def _permutation(self, epoch: int) -> torch.Tensor:
+        g = torch.Generator().manual_seed((self.seed * 0x9E3779B97F4A7C15 + 0x5EED + epoch) % (1 << 63))
+        return torch.randperm(self.episodes, generator=g)
+
+    def __iter__(self):
+        order = self._permutation(self.epoch)
+        while self.position < len(self):
+            k = self.position
+            self.position += 1
+            yield order[k * self.batch_size : (k + 1) * self.batch_size]
+        self.epoch, self.position = self.epoch + 1, 0
+
+    def state_dict(self) -> dict[str, int]:
+        return {"epoch": self.epoch, "position": self.position}
+
+    def load_state_dict(self, state: dict[str, int]) -> None:
+        self.epoch, self.position = int(state["epoch"]), int(state["position"])
 
 
 class AtomicCheckpointIO(TorchCheckpointIO):
