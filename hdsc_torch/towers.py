@@ -34,6 +34,23 @@ How the rows are computed is an *engine*, chosen with `engine=`: `"fast"` (the d
 torch code (`hdsc_torch.engines.fast`), falling back to the reference with a warning where it cannot;
 `"reference"` is plain nested autograd (`hdsc_torch.engines.reference`), exact and exponential in
 the relative degree — the oracle the fast engine is tested against.
+
+**Checks and their errors.** Every tower checks its declared relative degree *when it is constructed*
+(`docs/theory.md` §3: ∇ψ_i·G ≡ 0 for i < r − 1 and ∇ψ_{r−1}·G ≢ 0; for a Lyapunov tower the functions are
+V_0, χ_1 … χ_{r_l−1}), on probe states that need no data: `probe` if given, else `probe_states(system)`,
+32 states x ~ N(0, I_n) drawn with a fixed seed. Relative degree is a property of the functions, not of a
+state, so any states where they are finite will do; probe states where a function or its gradient is not
+finite are skipped. If none is left, or the user's functions fail there (a wrong shape or dtype: the first
+evaluation names it for the caller's states), the first evaluation checks instead. The first evaluation of
+a tower also checks, at its own states, that no function below the top depends on u; once the probe has
+confirmed the top row's authority, a state where b = 0 (h = 1 − x₀² at x₀ = 0 with r = 1) is no error.
+Three error classes say which check failed, all subclasses of `ValueError`:
+
+| error                 | raised when                                                | message starts |
+|-----------------------|------------------------------------------------------------|----------------|
+| `RelativeDegreeError` | the declared r contradicts the system (at construction)    | `relative degree:` |
+| `DomainError`         | a state lies outside the tower's domain ∩C_i (`evaluate`)  | `domain:`      |
+| `AdmissibilityError`  | no gains admit x0 (`hdsc_torch.admissibility`)             | `admissibility:` |
 """
 
 from __future__ import annotations
@@ -55,6 +72,65 @@ from hdsc_torch.systems.base import ControlAffineSDE
 RELATIVE_DEGREE_TOL = 1e-12
 
 Scalar = float | int | torch.Tensor
+
+#: how many probe states `probe_states` draws by default, and its seed
+PROBE_COUNT, PROBE_SEED = 32, 0
+
+
+class RelativeDegreeError(ValueError):
+    """A tower's declared relative degree contradicts its system (`docs/theory.md` §3).
+
+    The message starts with `"relative degree:"`, names the tower (`kind`) and its function, the declared
+    relative degree and what was found.
+
+    Attributes:
+        kind: `"barrier"`, `"hocbf"` or `"lyapunov"`.
+        function: the tower's function as the message names it, e.g. `"h (Ball)"`, `"V (QuadraticLyapunov)"`.
+        declared: the relative degree the tower was given.
+        found: the relative degree the states show, where it is lower than declared (the lowest function
+            with ∇φ·G ≢ 0 gives it); None where the top row has no control authority at any state (the
+            relative degree is higher than declared, or the states have none).
+        level: the function whose L_G contradicts the declaration, e.g. `"psi_1"` or `"V_0"`.
+    """
+
+    def __init__(
+        self, message: str, *, kind: str, function: str, declared: int, found: int | None, level: str
+    ):
+        super().__init__(message)
+        self.kind, self.function, self.declared = kind, function, declared
+        self.found, self.level = found, level
+
+
+class DomainError(ValueError):
+    """A state lies outside a tower's domain ∩C_i = {every level below the top row > 0}
+    (`docs/theory.md` §3–4). The message starts with `"domain:"` and names the tower, the level, its value
+    and the sample.
+
+    Attributes:
+        kind: `"barrier"`, `"hocbf"` or `"lyapunov"`.
+        level: the lowest failing level's name, e.g. `"psi_1"` or `"chi_1"`.
+        value: that level's value at the first failing sample (≤ 0, or NaN).
+        sample: the index of that sample in the batch.
+        count: how many samples of the batch are outside the domain.
+    """
+
+    def __init__(self, message: str, *, kind: str, level: str, value: float, sample: int, count: int):
+        super().__init__(message)
+        self.kind, self.level, self.value, self.sample, self.count = kind, level, value, sample, count
+
+
+def probe_states(
+    system: ControlAffineSDE,
+    count: int = PROBE_COUNT,
+    *,
+    seed: int = PROBE_SEED,
+    dtype: torch.dtype = torch.float64,
+    device: torch.device | str | None = None,
+) -> torch.Tensor:
+    """The states (count, n) at which a tower checks its relative degree when it is built: x ~ N(0, I_n),
+    drawn from a generator seeded with `seed`, so the check is the same in every process."""
+    g = torch.Generator().manual_seed(seed)
+    return torch.randn(count, system.state_dim, generator=g, dtype=dtype).to(device)
 
 
 class _Tower(nn.Module):
@@ -78,6 +154,7 @@ class _Tower(nn.Module):
         names: tuple[str, str | None, str],
         engine: EngineName,
         dtype: torch.dtype,
+        probe: torch.Tensor | Sequence[Sequence[float]] | None = None,
     ):
         super().__init__()
         if not isinstance(system, ControlAffineSDE):
@@ -102,7 +179,48 @@ class _Tower(nn.Module):
         self._weight_name = weight_name
         self.engine_name = engine
         self._engine = make_engine(engine, self)
+        #: the first evaluation checks ∇φ_i·G ≡ 0 below the top at its own states (once per tower)
         self._relative_degree_checked = False
+        #: the probe states showed ∇ψ_{r−1}·G ≢ 0: the top row's authority is confirmed, and a state without
+        #: any (e.g. h = 1 − x² at x = 0, r = 1) is then no relative-degree error
+        self._authority_confirmed = False
+        self._probe = None if probe is None else _probe_tensor(probe, system, dtype)
+
+    def _check_at_construction(self) -> None:
+        """Check the declared relative degree on the probe states (module docstring), the last step of every
+        tower's constructor. Raises `RelativeDegreeError`.
+
+        Any other error of the user's functions at the probe states (a wrong shape or dtype of f, G, Σ or
+        h) is left to the first evaluation, which raises it for the caller's own states; so is the check
+        where no probe state gives finite values.
+        """
+        device = next(iter(self.parameters())).device
+        x = self._probe if self._probe is not None else probe_states(self.system, dtype=self.dtype)
+        x = x.to(device)
+        try:
+            with torch.inference_mode(False), torch.enable_grad():  # the reference engine differentiates
+                ev = self._engine.evaluate(x, with_lie=True)
+        except Exception:  # the first evaluation raises it again, naming the caller's states
+            return
+        assert ev.lie_G is not None and ev.grad_norm is not None
+        finite = (
+            torch.isfinite(ev.lie_G.detach()).flatten(1).all(dim=1)
+            & torch.isfinite(ev.grad_norm.detach()).all(dim=1)
+            & torch.isfinite(ev.b.detach()).all(dim=1)
+        )
+        if not bool(finite.any()):  # nothing to judge here: the first evaluated states decide
+            return
+        keep = torch.nonzero(finite).flatten()
+        subset = TowerEvaluation(
+            x=ev.x[keep],
+            levels=ev.levels[keep],
+            a=ev.a[keep],
+            b=ev.b[keep],
+            lie_G=ev.lie_G[keep],
+            grad_norm=ev.grad_norm[keep],
+        )
+        self._check_relative_degree(subset, where="probe state", index=keep)
+        self._authority_confirmed = True
 
     # -- the TowerSpec interface the engines read -----------------------------------------------------
     def root(self, x: torch.Tensor) -> torch.Tensor:
@@ -134,6 +252,10 @@ class _Tower(nn.Module):
         `x` is checked (shape, dtype, finite). With `validate=False` a state outside the domain (some level
         ≤ 0) is not an error: its row is then meaningless and the caller masks it with
         `(levels > 0).all(1)`.
+
+        Raises:
+            DomainError: with `validate`, some state lies outside the tower's domain (the message names the
+                level, its value and the sample).
         """
         self.system.check_state(x)
         return self._evaluate(x, validate)
@@ -141,7 +263,8 @@ class _Tower(nn.Module):
     def evaluate_checked(self, x: torch.Tensor) -> TowerEvaluation:
         """`evaluate` for states the caller has already checked (finite, (B, n), floating): no host
         synchronisation and no domain check, so a closed-loop step validates its state once for all towers.
-        Only the first call of a tower checks the declared relative degree."""
+        The relative degree was checked at construction; the first call of a tower checks again at its own
+        states that no function below the top depends on u."""
         return self._evaluate(x, validate=False)
 
     def traceable(self, x: torch.Tensor) -> bool:
@@ -165,7 +288,7 @@ class _Tower(nn.Module):
         if validate:  # a state outside the domain is named before anything else is judged there
             self._check_levels(ev.levels)
         if check_lie:
-            self._check_relative_degree(ev)
+            self._check_relative_degree(ev, top=not self._authority_confirmed)
             self._relative_degree_checked = True
         return ev
 
@@ -183,10 +306,11 @@ class _Tower(nn.Module):
         return self.constraint(x)
 
     def check_relative_degree(self, x: torch.Tensor) -> None:
-        """Raise ValueError if the declared relative degree contradicts the system at the states `x`."""
+        """Raise `RelativeDegreeError` if the declared relative degree contradicts the system at the states
+        `x` (B, n) (the constructor has already checked it on its probe states)."""
         self.system.check_state(x)
         self._check_relative_degree(self._engine.evaluate(x.to(self.dtype), with_lie=True))
-        self._relative_degree_checked = True
+        self._relative_degree_checked = self._authority_confirmed = True
 
     # -- persistence ------------------------------------------------------------------------------
     def config(self) -> dict:
@@ -210,24 +334,52 @@ class _Tower(nn.Module):
         )
         if self.d is not None:
             config.update(d=float(self.d.detach()), decay=self.decay)
+        if self._probe is not None:  # a probe the user chose: the rebuilt tower checks at the same states
+            config["probe"] = self._probe.tolist()
         return config
 
     # -- validation -------------------------------------------------------------------------------
     def _level_name(self, i: int) -> str:
         raise NotImplementedError
 
+    def _describe(self) -> str:
+        """The tower and its function as the error messages name them, e.g. `"barrier tower of h (Ball)"`."""
+        return f"{self.kind} tower of {self._function_label()}"
+
+    def _function_label(self) -> str:
+        fn = self.function
+        name = getattr(fn, "__name__", None) if not isinstance(fn, nn.Module) else None
+        label = type(fn).__name__ if name is None else name
+        return f"{self._root_name} ({label})"
+
     def _check_levels(self, levels: torch.Tensor) -> None:
+        """Raise `DomainError` unless every level (B, L) is > 0 (NaN fails)."""
         bad = ~(levels > 0)
         if bool(bad.any()):
             sample, level = (int(v) for v in torch.nonzero(bad)[0])
             count = int(bad.any(dim=1).sum())
-            raise ValueError(
-                f"x must lie in the tower's domain, got {self._level_name(level)}(x) = "
-                f"{float(levels[sample, level].detach()):.6g}, not > 0, at sample {sample} "
-                f"({count} of {levels.shape[0]} samples are outside)"
+            name, value = self._level_name(level), float(levels[sample, level].detach())
+            raise DomainError(
+                f"domain: {self._describe()}: x must lie in the tower's domain, got "
+                f"{name}(x) = {value:.6g}, not > 0, at sample {sample} ({count} of {levels.shape[0]} samples "
+                "are outside)",
+                kind=self.kind,
+                level=name,
+                value=value,
+                sample=sample,
+                count=count,
             )
 
-    def _check_relative_degree(self, ev: TowerEvaluation) -> None:
+    def _check_relative_degree(
+        self,
+        ev: TowerEvaluation,
+        where: str = "sample",
+        index: torch.Tensor | None = None,
+        top: bool = True,
+    ) -> None:
+        """Raise `RelativeDegreeError` unless ∇φ_i·G vanishes at every state of `ev` for the functions below
+        the top and (with `top`) not at all of them for the top one (module docstring). `where` and `index`
+        (the states' indices in the caller's batch) name the state in the message."""
         assert ev.lie_G is not None and ev.grad_norm is not None
         G = self.system.G(ev.x)
         g_norm = torch.linalg.matrix_norm(G.detach()).unsqueeze(1)  # (B, 1)
@@ -236,21 +388,33 @@ class _Tower(nn.Module):
         zero = lie <= RELATIVE_DEGREE_TOL * scale + 1e-300
         names = self._lie_names()
         r = self.relative_degree
+        head = f"relative degree: {self._describe()}:"
         for i, name in enumerate(names[:-1]):
             if not bool(zero[:, i].all()):
                 s = int(torch.nonzero(~zero[:, i])[0])
-                raise ValueError(
-                    f"relative_degree={r} contradicts the system: ∇{name}·G must vanish below the top, "
-                    f"got |∇{name}·G| = {float(lie[s, i]):.3g} at sample {s} (the relative degree is {i + 1} "
-                    "or the function is wrong)"
+                at = s if index is None else int(index[s])
+                raise RelativeDegreeError(
+                    f"{head} relative_degree={r} contradicts the system: ∇{name}·G must vanish below the "
+                    f"top, got |∇{name}·G| = {float(lie[s, i]):.3g} at {where} {at}, so the relative degree "
+                    f"found is {i + 1}, not {r} (or the function is wrong)",
+                    kind=self.kind,
+                    function=self._function_label(),
+                    declared=r,
+                    found=i + 1,
+                    level=name,
                 )
         # b ≡ 0 only where L_G vanishes exactly: genuine authority can be 1e−17 of ‖∇ψ‖‖G‖ (a chain at r = 5
         # with small γ), far below any rounding threshold, and is not a wrong relative degree.
-        if bool((lie[:, -1] == 0).all()):
-            raise ValueError(
-                f"relative_degree={r} contradicts the system: the top row must depend on u, got b ≡ 0 "
-                f"(∇{names[-1]}·G = 0 at all {ev.b.shape[0]} states); the relative degree is higher than "
-                f"{r}, or the states have no control authority"
+        if top and bool((lie[:, -1] == 0).all()):
+            raise RelativeDegreeError(
+                f"{head} relative_degree={r} contradicts the system: the top row must depend on u, got b ≡ 0 "
+                f"(∇{names[-1]}·G = 0 at all {ev.b.shape[0]} {where}s), so the relative degree found is "
+                f"higher than {r}, or the states have no control authority",
+                kind=self.kind,
+                function=self._function_label(),
+                declared=r,
+                found=None,
+                level=names[-1],
             )
 
     def _lie_names(self) -> list[str]:
@@ -269,6 +433,11 @@ class BarrierTower(_Tower):
         engine: `"fast"` (default: the tower derived symbolically once and emitted as torch code,
             `hdsc_torch.engines.fast`) or `"reference"` (nested autograd, the test oracle).
         dtype: computation dtype, float64 by default.
+        probe: states (P, n) at which the constructor checks the relative degree (module docstring);
+            default `probe_states(system)`.
+
+    Raises:
+        RelativeDegreeError: `relative_degree` contradicts the system at the probe states.
     """
 
     kind = "barrier"
@@ -285,11 +454,13 @@ class BarrierTower(_Tower):
         *,
         engine: EngineName = "fast",
         dtype: torch.dtype = torch.float64,
+        probe: torch.Tensor | Sequence[Sequence[float]] | None = None,
     ):
         r = relative_degree if isinstance(relative_degree, int) else 0
         super().__init__(
-            system, h, relative_degree, gamma, alpha, max(r, 1), ("h", "gamma", "alpha"), engine, dtype
+            system, h, relative_degree, gamma, alpha, max(r, 1), ("h", "gamma", "alpha"), engine, dtype, probe
         )
+        self._check_at_construction()
 
     @property
     def gamma(self) -> torch.Tensor:
@@ -326,6 +497,10 @@ class HOCBFTower(_Tower):
         alpha: r class-K modules α_0 … α_{r−1}, or floats k meaning `Linear(k)` (one is repeated).
         engine: `"fast"` (default: derived symbolically with Σ = 0) or `"reference"` (autograd).
         dtype: computation dtype, float64 by default.
+        probe: states (P, n) for the relative-degree check at construction, as for `BarrierTower`.
+
+    Raises:
+        RelativeDegreeError: `relative_degree` contradicts the system at the probe states.
     """
 
     kind = "hocbf"
@@ -341,11 +516,13 @@ class HOCBFTower(_Tower):
         *,
         engine: EngineName = "fast",
         dtype: torch.dtype = torch.float64,
+        probe: torch.Tensor | Sequence[Sequence[float]] | None = None,
     ):
         r = relative_degree if isinstance(relative_degree, int) else 0
         super().__init__(
-            system, h, relative_degree, None, alpha, max(r, 1), ("h", None, "alpha"), engine, dtype
+            system, h, relative_degree, None, alpha, max(r, 1), ("h", None, "alpha"), engine, dtype, probe
         )
+        self._check_at_construction()
 
     def weights(self) -> torch.Tensor:
         """No weights: an empty tensor (0,)."""
@@ -373,7 +550,11 @@ class LyapunovTower(_Tower):
         beta: r_l − 1 class-K modules β_1 … β_{r_l−1} or floats (a single one is repeated).
         d: the margin of χ_1 = d − 𝓛_0 V_0 − c V_0 (learnable).
         decay: c ≥ 0, a fixed requested decay rate (default 0, the paper's form).
-        engine, dtype: as for `BarrierTower`.
+        engine, dtype, probe: as for `BarrierTower`.
+
+    Raises:
+        RelativeDegreeError: `relative_degree` contradicts the system at the probe states (V_0, χ_1 …
+            χ_{r_l−2} must not depend on u; χ_{r_l−1}'s rate must).
     """
 
     kind = "lyapunov"
@@ -390,10 +571,11 @@ class LyapunovTower(_Tower):
         decay: float = 0.0,
         engine: EngineName = "fast",
         dtype: torch.dtype = torch.float64,
+        probe: torch.Tensor | Sequence[Sequence[float]] | None = None,
     ):
         r = relative_degree if isinstance(relative_degree, int) else 1
         super().__init__(
-            system, V, relative_degree, upsilon, beta, r - 1, ("V", "upsilon", "beta"), engine, dtype
+            system, V, relative_degree, upsilon, beta, r - 1, ("V", "upsilon", "beta"), engine, dtype, probe
         )
         d_value = float(d.detach()) if isinstance(d, torch.Tensor) else d
         if isinstance(d_value, bool) or not isinstance(d_value, float | int) or not math.isfinite(d_value):
@@ -402,6 +584,7 @@ class LyapunovTower(_Tower):
             raise ValueError(f"decay must be a finite float >= 0, got {decay!r}")
         self.d = nn.Parameter(torch.tensor(float(d_value), dtype=dtype))
         self.decay = float(decay)
+        self._check_at_construction()
 
     @property
     def upsilon(self) -> torch.Tensor:
@@ -413,6 +596,22 @@ class LyapunovTower(_Tower):
 
     def _lie_names(self) -> list[str]:
         return ["V_0"] + [f"chi_{i}" for i in range(1, self.relative_degree)]
+
+
+def _probe_tensor(
+    probe: torch.Tensor | Sequence[Sequence[float]], system: ControlAffineSDE, dtype: torch.dtype
+) -> torch.Tensor:
+    """`probe` as a checked (P, n) tensor of the tower's dtype (finite, P ≥ 1)."""
+    try:
+        x = torch.as_tensor(probe, dtype=dtype).detach()
+    except (TypeError, ValueError, RuntimeError):
+        raise ValueError(f"probe must be states (P, {system.state_dim}): a tensor or nested lists") from None
+    if x.ndim == 1:
+        x = x[None]
+    system.check_state(x, "probe")
+    if x.shape[0] == 0:
+        raise ValueError(f"probe must hold at least one state (P, {system.state_dim}), got none")
+    return x.clone()
 
 
 def _positive_vector(
@@ -455,13 +654,18 @@ def build_tower(config: dict, system: ControlAffineSDE) -> BarrierTower | HOCBFT
     Also the form written by hand in YAML configs: `engine` and `dtype` may be left out, and the
     class-K functions may be given as `alpha`/`beta` (floats k for `Linear(k)` or `{class, kwargs}`).
     `kind` is `"barrier"` (the default), `"hocbf"` (keys as for a barrier, without `gamma`) or `"lyapunov"`.
+    `probe` (a list of states, optional) replaces the default probe states of the relative-degree check.
+
+    Raises:
+        RelativeDegreeError: the declared relative degree contradicts the system (checked here, at
+            construction).
     """
     from hdsc_torch.classk import build_class_k
     from hdsc_torch.functions import build_function
 
     kind = config.get("kind", "barrier")
     check_option("kind", kind, TowerKind)
-    common_keys = {"kind", "function", "relative_degree", "class_k", "engine", "dtype"}
+    common_keys = {"kind", "function", "relative_degree", "class_k", "engine", "dtype", "probe"}
     own = {"barrier": {"gamma", "alpha"}, "hocbf": {"alpha"}, "lyapunov": {"upsilon", "beta", "d", "decay"}}
     known = common_keys | own[kind]
     check_keys(f"{kind} tower", config, known, required=("function", "relative_degree"))
@@ -475,7 +679,9 @@ def build_tower(config: dict, system: ControlAffineSDE) -> BarrierTower | HOCBFT
     elif isinstance(class_k, dict):
         class_k = build_class_k(class_k, dtype)
     function = build_function(config["function"])
-    common = {"dtype": dtype}
+    common: dict = {"dtype": dtype}
+    if config.get("probe") is not None:
+        common["probe"] = config["probe"]
     if "engine" in config:
         common["engine"] = config["engine"]
     r = config["relative_degree"]

@@ -192,3 +192,106 @@ def test_lyapunov_chain_r3_upsilon_and_the_d_advice():
     # χ_1 = d − 𝓛_0V_0 = d − x_0 x_1 depends on no υ: with d = 0 it is −0.4 at the first state
     with pytest.raises(ValueError, match=r"chi_1\(x0\) = -0.4 .* for d > 0.4 \(now d = 0\)"):
         propose_gains(tower(1.0, 0.0), x0)
+
+
+# -- feasibility of the QP near the boundary: a closed form ---------------------------------------------
+#
+# The double integrator ẍ = u, |u| ≤ ū, noise σ dW on v = ẋ (`ChainOfIntegrators(2)`), must keep |x| < R:
+# h = R² − x², r_b = 2, α_i(s) = k_i s. Written out by hand (docs/theory.md §3 and the Itô rule of §2.2;
+# ∇h ⊥ Σ, so the first step has no Itô term):
+#
+#     ψ_1 = k_0 h − 2γ_0 x v / h²,
+#     ∂ψ_1/∂x = −2k_0 x − 2γ_0 v (1/h² + 4x²/h³),     ∂ψ_1/∂v = −2γ_0 x / h²,     ∂²ψ_1/∂v² = 0,
+#     a = k_1 ψ_1 + γ_1 v ∂ψ_1/∂x / ψ_1² − γ_1 σ² (∂ψ_1/∂v)² / ψ_1³,     b = γ_1 ∂ψ_1/∂v / ψ_1².
+#
+# The top row a + b u ≥ 0 can hold with |u| ≤ ū iff a + |b| ū ≥ 0: for x > 0 (b < 0) it asks u ≤ a/|b|,
+# i.e. a deceleration of at least −a/|b|, which the box gives iff −a/|b| ≤ ū.
+
+R, U_MAX = 1.0, 1.0
+BOX = ([-1.0, -2.0], [1.0, 2.0])  # x, v
+
+
+def double_integrator_layer(sigma, gamma, alpha):
+    from hdsc_torch import SafetyLayer
+
+    system = ChainOfIntegrators(2, sigma=sigma)
+    h = Ball([0.0], R, dims=[0], safe="inside")
+    tower = BarrierTower(system, h, 2, gamma=gamma, alpha=alpha, engine="fast")
+    return SafetyLayer(system, [tower], None, Q=1.0, u_lo=[-U_MAX], u_hi=[U_MAX])
+
+
+def double_integrator_rows(x, sigma, gamma, alpha):
+    """(h, ψ_1, a, b) at states x (N, 2), by the closed form above."""
+    (g0, g1), (k0, k1) = gamma, alpha
+    X, V = x.unbind(1)
+    h = R**2 - X**2
+    psi1 = k0 * h - 2 * g0 * X * V / h**2
+    psi1_x = -2 * k0 * X - 2 * g0 * V * (1 / h**2 + 4 * X**2 / h**3)
+    psi1_v = -2 * g0 * X / h**2
+    a = k1 * psi1 + g1 * V * psi1_x / psi1**2 - g1 * sigma**2 * psi1_v**2 / psi1**3
+    b = g1 * psi1_v / psi1**2
+    return h, psi1, a, b
+
+
+def test_feasibility_near_the_boundary_equals_the_closed_form():
+    from hdsc_torch.admissibility import check_feasibility, sample_safe_states
+
+    stats = pytest.importorskip("scipy.stats")
+    sigma, gamma, alpha, band = 0.2, (0.1, 0.1), (1.0, 1.0), 0.5
+    layer = double_integrator_layer(sigma, gamma, alpha)
+    x = sample_safe_states(layer, *BOX, 2000, band=band, seed=3)
+    assert x.shape == (2000, 2)
+    h, psi1, a, b = double_integrator_rows(x, sigma, gamma, alpha)
+    assert bool(((h > 0) & (h <= band) & (psi1 > 0)).all())  # in ∩C_i, near ∂C_0
+    report = check_feasibility(layer, x)
+    assert report.count == 2000 and report.excluded == 0
+    capacity = a + b.abs() * U_MAX
+    normalised = capacity / (a.abs() + b.abs() * U_MAX)
+    assert float(normalised.abs().min()) > 1e-9  # no state so close to the edge that rounding could decide
+    torch.testing.assert_close(report.capacity[:, 0], capacity, rtol=1e-9, atol=0.0)
+    assert torch.equal(report.feasible, capacity >= 0)  # the QP's verdict is the closed form's, everywhere
+    k = int((capacity >= 0).sum())
+    assert 0 < k < 2000 and report.feasible_count == k and report.fraction == k / 2000
+    lo = stats.beta.ppf(0.025, k, 2000 - k + 1)  # Clopper–Pearson from the beta quantiles
+    hi = stats.beta.ppf(0.975, k + 1, 2000 - k)
+    assert report.interval == pytest.approx((lo, hi), rel=1e-6)
+    w = int(report.worst[0])  # the worst state: infeasible, and the least normalised capacity of all
+    assert not bool(report.feasible[w]) and w == int(torch.argmin(normalised))
+    assert f"{k} of 2000" in report.message and "Clopper–Pearson" in report.message
+
+
+def test_a_gamma_0_scan_says_which_gains_make_every_sampled_state_feasible():
+    from hdsc_torch.admissibility import scan_gains
+
+    sigma, gamma, alpha, band = 0.0, (0.1, 0.1), (1.0, 1.0), 0.5
+    layer = double_integrator_layer(sigma, gamma, alpha)
+    factors = (1.0, 10.0, 100.0, 1000.0)
+    scan = scan_gains(layer, *BOX, factors, band=band, gain="gamma_0", count=1000, draws=20_000, seed=1)
+    torch.testing.assert_close(layer.barriers[0].gamma.detach(), torch.tensor(gamma, dtype=D))  # restored
+    expected_holding = []
+    for s, report, values in zip(factors, scan.reports, scan.values, strict=True):
+        scaled = (gamma[0] * s, gamma[1])
+        assert values["gamma"] == pytest.approx(list(scaled), rel=1e-12)
+        h, psi1, a, b = double_integrator_rows(report.states, sigma, scaled, alpha)
+        assert report.count == 1000 and bool(((h > 0) & (h <= band) & (psi1 > 0)).all())
+        closed = a + b.abs() * U_MAX >= 0
+        assert torch.equal(report.feasible, closed), s
+        if bool(closed.all()):
+            expected_holding.append(s)
+    assert scan.holding == tuple(expected_holding)
+    assert 0 < len(expected_holding) < len(factors)  # the scan separates gains that hold from those that fail
+    assert scan.feasible_range == (min(expected_holding), max(expected_holding)) and scan.contiguous
+    assert "every sampled state is feasible for s in" in scan.message
+
+
+def test_no_state_near_the_boundary_and_no_admissible_gains_are_admissibility_errors():
+    from hdsc_torch.admissibility import AdmissibilityError, sample_safe_states
+
+    layer = double_integrator_layer(0.1, (0.1, 0.1), (1.0, 1.0))
+    with pytest.raises(AdmissibilityError, match=r"^admissibility: none of 1000 states drawn in the box"):
+        sample_safe_states(layer, [1.5, -1.0], [2.0, 1.0], 10, band=0.5, max_draws=1000)  # all |x| > R
+    tower = layer.barriers[0]
+    with pytest.raises(AdmissibilityError, match=r"^admissibility: no gains make x0 admissible"):
+        propose_gains(tower, torch.tensor([1.2, 0.0], dtype=D))
+    with pytest.raises(ValueError, match="band must be a float > 0"):
+        sample_safe_states(layer, *BOX, 10, band=-1.0)

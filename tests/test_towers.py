@@ -312,3 +312,88 @@ def test_linear_alpha_from_float_equals_module():
     a2, b2 = BarrierTower(Unicycle(), car_h, 2, alpha=[Linear(2.0), Linear(3.0)]).constraint(x)
     torch.testing.assert_close(a1, a2, rtol=0, atol=0)
     torch.testing.assert_close(b1, b2, rtol=0, atol=0)
+
+
+# -- the relative-degree check at construction, and which error is which ----------------------------------
+
+
+@ENGINES
+@pytest.mark.parametrize(
+    ("kind", "declared", "found", "level"),
+    [("barrier", 1, None, "psi_0"), ("barrier", 3, 2, "psi_1"), ("lyapunov", 3, 2, "chi_1")],
+)
+def test_a_wrong_relative_degree_is_an_error_at_construction(engine, kind, declared, found, level):
+    """The car's position functions have relative degree 2. The tower is only built, never evaluated: the
+    check runs on the documented probe states, so the error needs no data and names what it found."""
+    from hdsc_torch.towers import RelativeDegreeError
+
+    car = Unicycle(sigma=0.1)
+    with pytest.raises(RelativeDegreeError) as caught:
+        if kind == "barrier":
+            BarrierTower(car, car_h, declared, engine=engine)
+        else:
+            LyapunovTower(car, car_V, declared, d=1.0, engine=engine)
+    err = caught.value
+    assert isinstance(err, ValueError)
+    assert (err.kind, err.declared, err.found, err.level) == (kind, declared, found, level)
+    message = str(err)
+    assert message.startswith(f"relative degree: {kind} tower of ")
+    assert f"relative_degree={declared} contradicts the system" in message
+    if found is None:
+        assert "the top row must depend on u, got b ≡ 0" in message and "at all 32 probe states" in message
+    else:
+        assert f"the relative degree found is {found}, not {declared}" in message
+
+
+def test_the_probe_needs_no_data_and_a_state_without_authority_is_no_relative_degree_error():
+    """h = 1 − x₀² on ẋ₀ = u has relative degree 1, but b = −2x₀ γ/h² vanishes at x₀ = 0. The probe states
+    confirm the authority at construction, so evaluating at x₀ = 0 alone is no error (it used to be, by the
+    first-call check: "b ≡ 0 at all 1 states")."""
+    from hdsc_torch.towers import probe_states
+
+    system = ChainOfIntegrators(1, sigma=0.1)
+    h = lambda x: 1 - x[:, 0] ** 2  # noqa: E731
+    tower = BarrierTower(system, h, 1, engine="reference")
+    ev = tower.evaluate(torch.zeros(1, 1, dtype=D))
+    assert float(ev.b.detach().abs().max()) == 0.0
+    probe = probe_states(system)
+    assert probe.shape == (32, 1) and torch.equal(probe, probe_states(system))  # the same in every call
+    # a probe of the caller's choice at x₀ = 0 alone shows no authority: that is an error at construction,
+    # and the message says the states may be the cause
+    from hdsc_torch.towers import RelativeDegreeError
+
+    with pytest.raises(
+        RelativeDegreeError, match=r"b ≡ 0 \(∇psi_0·G = 0 at all 1 probe states\).*no control"
+    ):
+        BarrierTower(system, h, 1, engine="reference", probe=[[0.0]])
+
+
+def test_a_chosen_probe_travels_with_the_config():
+    from hdsc_torch.functions import Ball
+    from hdsc_torch.towers import build_tower
+
+    system = ChainOfIntegrators(2, sigma=0.1)
+    tower = BarrierTower(
+        system, Ball([0.0], 1.0, dims=[0], safe="inside"), 2, probe=[[0.3, 0.1], [0.5, -0.2]]
+    )
+    config = tower.config()
+    assert config["probe"] == [[0.3, 0.1], [0.5, -0.2]]
+    rebuilt = build_tower(config, system)
+    assert torch.equal(rebuilt._probe, tower._probe)
+    assert "probe" not in BarrierTower(system, Ball([0.0], 1.0, dims=[0], safe="inside"), 2).config()
+    with pytest.raises(ValueError, match=r"probe must have shape \(B, 2\)"):
+        BarrierTower(system, Ball([0.0], 1.0, dims=[0], safe="inside"), 2, probe=[[0.3, 0.1, 0.0]])
+
+
+def test_a_state_outside_the_domain_is_a_domain_error():
+    from hdsc_torch.towers import DomainError
+
+    tower = BarrierTower(Unicycle(sigma=0.1), car_h, 2, engine="reference")
+    x = torch.tensor([[0.0, 0.0, 0.0, 1.0], [3.0, 2.5, 0.0, 1.0]], dtype=D)  # the second: inside the obstacle
+    with pytest.raises(DomainError) as caught:
+        tower.evaluate(x)
+    err = caught.value
+    assert isinstance(err, ValueError) and not str(err).startswith("relative degree")
+    assert (err.kind, err.level, err.sample, err.count) == ("barrier", "psi_0", 1, 1)
+    assert err.value == pytest.approx(-0.36)
+    assert str(err).startswith("domain: barrier tower of h (car_h): x must lie in the tower's domain")
