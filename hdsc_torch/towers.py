@@ -194,7 +194,8 @@ class _Tower(nn.Module):
         h) is left to the first evaluation, which raises it for the caller's own states; so is the check
         where no probe state gives finite values.
         """
-        device = next(iter(self.parameters())).device
+        first = next(iter(self.parameters()), None)
+        device = torch.device("cpu") if first is None else first.device
         x = self._probe if self._probe is not None else probe_states(self.system, dtype=self.dtype)
         x = x.to(device)
         try:

@@ -116,3 +116,21 @@ def test_chain_fit_exports_a_layer_at_every_relative_degree(r_b, r_l, tmp_path):
     assert bool(ours.barrier_in_domain.all()) and bool(ours.lyapunov_in_domain.any())
     torch.testing.assert_close(theirs.u, ours.u, rtol=0.0, atol=0.0)
     assert torch.equal(theirs.feasible, ours.feasible) and torch.equal(theirs.in_domain, ours.in_domain)
+
+
+@pytest.mark.parametrize("r_b", [1, 2, 3])
+def test_a_wrong_declared_relative_degree_stops_the_learner_with_a_relative_degree_error(r_b):
+    """Declared one higher than the chain gives, the barrier is refused while the learner is built, with
+    the error class and a message that say it is the relative degree (not the domain of x0)."""
+    from hdsc_torch.towers import RelativeDegreeError
+
+    model = chain_model(r_b, 2)
+    model["layer"]["barriers"][0].update(
+        relative_degree=r_b + 1, gamma=[0.5] * (r_b + 1), alpha=[2.0] * (r_b + 1)
+    )
+    with pytest.raises(RelativeDegreeError) as caught:
+        SafetyLearner(**model)
+    err = caught.value
+    assert (err.kind, err.declared, err.found, err.level) == ("barrier", r_b + 1, r_b, f"psi_{r_b - 1}")
+    assert str(err).startswith("relative degree: barrier tower of h (Ball): ")
+    assert "domain" not in str(err)
