@@ -34,11 +34,9 @@ they measure the config's initial gains.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import sys
-import traceback
 import warnings
 from pathlib import Path
 
@@ -47,6 +45,7 @@ from pytorch_lightning.callbacks import ModelCheckpoint
 from pytorch_lightning.cli import LightningCLI
 
 from hdsc_torch._config import ConfigError, add_search_path, read_yaml
+from hdsc_torch._errors import console, run_command
 from hdsc_torch._io import write_text_atomic
 from hdsc_torch.experiment import summary
 from hdsc_torch.layer import FILE_FORMAT
@@ -56,7 +55,6 @@ from hdsc_torch.training import (
     LastCheckpoint,
     LayerExport,
     SafetyLearner,
-    TrainingStoppedError,
 )
 
 SUBCOMMANDS = ("fit", "validate", "test", "predict")
@@ -211,32 +209,7 @@ def main(argv: list[str] | None = None) -> SafetyCLI:
     """Run the CLI on `argv` (default: the command line); with a subcommand and no `--config`, the built-in
     default config is used. Errors print one line and exit (module docstring); `--debug` re-raises them."""
     args = list(sys.argv[1:] if argv is None else argv)
-    debug = "--debug" in args
-    args = [a for a in args if a != "--debug"]
-    try:
-        return _run(args, from_command_line=argv is None)
-    except argparse.ArgumentError as err:  # jsonargparse: an unknown option, a value of the wrong type
-        if debug:
-            raise
-        lines = str(err).strip().splitlines()
-        shown = "\n".join(lines[:6]) + ("\n  …" if len(lines) > 6 else "")
-        print(f"error: {shown}\n  (`{_prog(args)} --help` lists the options)", file=sys.stderr)
-        raise SystemExit(2) from None
-    except (ConfigError, FileNotFoundError, ImportError, TrainingStoppedError) as err:
-        if debug:
-            raise
-        print(f"error: {err}", file=sys.stderr)
-        raise SystemExit(1 if isinstance(err, TrainingStoppedError) else 2) from None
-    except ValueError as err:  # a check of a user class or of the towers at construction
-        if debug:
-            raise
-        where = traceback.extract_tb(err.__traceback__)[-1]
-        print(
-            f"error: {err}\n  (raised in {Path(where.filename).name}:{where.lineno}; "
-            "--debug shows the traceback)",
-            file=sys.stderr,
-        )
-        raise SystemExit(2) from None
+    return run_command(lambda a: _run(a, from_command_line=argv is None), args, _prog(args))
 
 
 def _prog(args: list[str]) -> str:
@@ -266,3 +239,7 @@ def _run(args: list[str], from_command_line: bool) -> SafetyCLI:
             parser_kwargs={"exit_on_error": False, **{c: {"exit_on_error": False} for c in SUBCOMMANDS}},
             args=None if from_command_line else args,
         )
+
+
+#: the `hdsc-train` console script
+run = console(main)

@@ -49,9 +49,9 @@ from pathlib import Path
 from typing import Any
 
 import torch
-import yaml
 
-from hdsc_torch._config import check_keys
+from hdsc_torch._config import ConfigError, check_keys, read_yaml
+from hdsc_torch._errors import console, run_command
 from hdsc_torch._io import write_atomic, write_text_atomic
 from hdsc_torch.experiment import Experiment, check_count, load_config, set_dotted
 from hdsc_torch.layer import load_safety_layer
@@ -85,10 +85,9 @@ class Suite:
     @classmethod
     def load(cls, path: str | Path) -> Suite:
         path = Path(path)
-        with open(path) as fh:
-            spec = yaml.safe_load(fh)
+        spec = read_yaml(path)
         if not isinstance(spec, dict):
-            raise ValueError(f"suite {path} must be a mapping, got {type(spec).__name__}")
+            raise ConfigError(f"suite {path} must be a mapping, got {type(spec).__name__}")
         check_keys("suite", spec, {"experiment", "trajectories", "controllers"}, required=("experiment",))
         config = load_config(path.parent / spec["experiment"])
         n = check_count("suite.trajectories", spec.get("trajectories", 1000))
@@ -280,6 +279,11 @@ def write_results(
 
 
 def main(argv: list[str] | None = None) -> dict[str, dict[str, Any]]:
+    """Run `hdsc-compare` on `argv` (default: the command line); one-line errors (`--debug`: traceback)."""
+    return run_command(_main, argv, "hdsc-compare")
+
+
+def _main(argv: list[str]) -> dict[str, dict[str, Any]]:
     parser = argparse.ArgumentParser(
         prog="hdsc-compare", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
@@ -296,6 +300,9 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, Any]]:
     print(f"results written to {output}/")
     return metrics
 
+
+#: the `hdsc-compare` console script
+run = console(main)
 
 if __name__ == "__main__":
     main()

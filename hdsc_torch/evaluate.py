@@ -26,6 +26,7 @@ from typing import Any
 import yaml
 
 from hdsc_torch._config import ConfigError
+from hdsc_torch._errors import console, run_command
 from hdsc_torch.experiment import Experiment, load_config, set_dotted, summary, write_outputs
 from hdsc_torch.layer import SafetyLayer, load_safety_layer
 
@@ -57,6 +58,11 @@ def _check_same_world(path: Path, layer: SafetyLayer, world: SafetyLayer) -> Non
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
+    """Run `hdsc-evaluate` on `argv` (default: the command line); one-line errors (`--debug`: traceback)."""
+    return run_command(_main, argv, "hdsc-evaluate")
+
+
+def _main(argv: list[str]) -> dict[str, Any]:
     parser = argparse.ArgumentParser(
         prog="hdsc-evaluate", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
@@ -96,6 +102,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     print(f"results written to {output}/")
     return metrics
 
+
+#: the `hdsc-evaluate` console script
+run = console(main)
 
 if __name__ == "__main__":
     main()

@@ -33,6 +33,7 @@ from torch import nn
 
 from hdsc_torch._config import (
     ConfigError,
+    add_search_path,
     check_count,
     check_floats,
     check_keys,
@@ -72,6 +73,8 @@ _SECTIONS = {"seed_everything", "trainer", "model", "data", "optimizer", "lr_sch
 def load_config(path: str | os.PathLike) -> dict[str, Any]:
     """Read a YAML config (the LightningCLI sections `seed_everything`, `trainer`, `model`, `data`)."""
     config = read_yaml(path)
+    add_search_path(Path(path).parent)  # a user class it names may live next to it
+    add_search_path(Path.cwd())
     if not isinstance(config, dict):
         shown = "empty" if config is None else f"a {type(config).__name__}"
         raise ConfigError(f"{path} must hold a mapping of the sections {sorted(_SECTIONS)}; it is {shown}")

@@ -51,6 +51,7 @@ from typing import Any, Literal
 
 import pytorch_lightning as pl
 import torch
+from pytorch_lightning.callbacks import Checkpoint
 from pytorch_lightning.plugins.io import TorchCheckpointIO
 
 from hdsc_torch._config import ConfigError, check_count, check_option, check_positive
@@ -555,8 +556,13 @@ class EpisodeData(pl.LightningDataModule):
         return torch.utils.data.DataLoader(ids, batch_size=batch, shuffle=shuffle)
 
     def train_dataloader(self) -> EpisodeBatches:
-        seed = self.trainer.lightning_module.experiment.seed if self.trainer is not None else 0
-        return EpisodeBatches(self.train_episodes, self.batch_size, seed)
+        trainer = self.trainer
+        if trainer is None:
+            return EpisodeBatches(self.train_episodes, self.batch_size, 0)
+        seed = trainer.lightning_module.experiment.seed
+        return EpisodeBatches(
+            self.train_episodes, self.batch_size, seed, trainer.global_rank, trainer.world_size
+        )
 
     def val_dataloader(self):
         return self._loader(VAL_EPISODES, self.val_episodes, self.eval_batch_size, False)
@@ -567,30 +573,34 @@ class EpisodeData(pl.LightningDataModule):
 
 class EpisodeBatches:
     """The training episode ids, in batches: epoch e is a permutation of 0 … N − 1 drawn from a generator
-    seeded by (seed, e), cut into batches of `batch_size` (the last one shorter).
+    seeded by (seed, e); under DDP rank r of R takes every R-th id of it (padded by wrapping around to
+    ⌈N/R⌉, as `DistributedSampler` does), cut into batches of `batch_size` (the last one shorter).
 
     Stateful (`state_dict` / `load_state_dict`, which Lightning saves in a checkpoint): a run resumed from a
     checkpoint trains on exactly the batches an uninterrupted run would, so that both end bit-identical.
-    The state counts the batches Lightning has taken (`consumed`), not those it has prefetched.
     """
 
-    def __init__(self, episodes: int, batch_size: int, seed: int):
+    def __init__(self, episodes: int, batch_size: int, seed: int, rank: int = 0, world_size: int = 1):
         self.episodes, self.batch_size, self.seed = episodes, batch_size, seed
+        self.rank, self.world_size = rank, world_size
+        self.per_rank = math.ceil(episodes / world_size)
         self.epoch, self.position = 0, 0
 
     def __len__(self) -> int:
-        return math.ceil(self.episodes / self.batch_size)
+        return math.ceil(self.per_rank / self.batch_size)
 
-    def _permutation(self, epoch: int) -> torch.Tensor:
+    def _share(self, epoch: int) -> torch.Tensor:
         g = torch.Generator().manual_seed((self.seed * 0x9E3779B97F4A7C15 + 0x5EED + epoch) % (1 << 63))
-        return torch.randperm(self.episodes, generator=g)
+        order = torch.randperm(self.episodes, generator=g)
+        padded = order.repeat(math.ceil(self.per_rank * self.world_size / self.episodes))
+        return padded[: self.per_rank * self.world_size][self.rank :: self.world_size]
 
     def __iter__(self):
-        order = self._permutation(self.epoch)
+        share = self._share(self.epoch)
         while self.position < len(self):
             k = self.position
             self.position += 1
-            yield order[k * self.batch_size : (k + 1) * self.batch_size]
+            yield share[k * self.batch_size : (k + 1) * self.batch_size]
         self.epoch, self.position = self.epoch + 1, 0
 
     def state_dict(self) -> dict[str, int]:
@@ -610,9 +620,13 @@ class AtomicCheckpointIO(TorchCheckpointIO):
         write_atomic(path, lambda fh: torch.save(checkpoint, fh))
 
 
-class LastCheckpoint(pl.Callback):
+class LastCheckpoint(Checkpoint):
     """Keep `last.ckpt` (next to the monitored checkpoints) the latest state: after every validation and at
     the end of training, so that `--ckpt_path last` resumes where the run stopped.
+
+    A `Checkpoint` subclass, so that Lightning runs it after the `ModelCheckpoint` (it moves checkpoint
+    callbacks to the end, in order): last.ckpt then records that callback's best checkpoint of the same
+    validation, and a run resumed from it exports the same best weights as one never interrupted.
 
     Lightning 2.6's `ModelCheckpoint(save_last=True)` writes last.ckpt only when it also writes a top-k
     checkpoint: after a validation that did not improve `val/objective`, last.ckpt stayed at an older step

@@ -387,7 +387,9 @@ def test_ddp_two_cpu_processes_end_with_identical_parameters_and_draw_different_
     assert "distributed_backend=gloo" in out.stdout + out.stderr
 
 
-def test_a_killed_run_resumes_from_its_last_checkpoint(tmp_path):
+def test_a_killed_run_resumes_from_its_last_checkpoint_bit_identical_to_an_uninterrupted_run(tmp_path):
+    """SIGKILL mid-fit, `--ckpt_path last`: every file whole, and the resumed run ends with exactly the
+    parameters, the exported layer and the episode order of a run that was never interrupted."""
     cmd = fit_command(
         tmp_path,
         "--trainer.max_steps",
@@ -421,7 +423,20 @@ def test_a_killed_run_resumes_from_its_last_checkpoint(tmp_path):
     )
     assert out.returncode == 0, out.stderr[-3000:]
     assert "Restoring states from the checkpoint" in out.stdout + out.stderr
-    assert torch.load(last, weights_only=False)["global_step"] == killed_at + 2
+    resumed = torch.load(last, weights_only=False)
+    assert resumed["global_step"] == killed_at + 2
+    whole = tmp_path / "uninterrupted"
+    cmd3 = fit_command(whole, *cmd2[cmd2.index("--trainer.max_steps") :])
+    out = subprocess.run(cmd3, cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-3000:]
+    reference = torch.load(whole / "checkpoints" / "last.ckpt", weights_only=False)
+    assert reference["global_step"] == killed_at + 2
+    assert resumed["state_dict"].keys() == reference["state_dict"].keys()
+    for key, value in reference["state_dict"].items():
+        assert torch.equal(resumed["state_dict"][key], value), key
+    layers = [torch.load(d / "checkpoints" / "safety_layer.pt", weights_only=True) for d in (tmp_path, whole)]
+    for key, value in layers[1]["state_dict"].items():
+        assert torch.equal(layers[0]["state_dict"][key], value), key
 
 
 def test_a_step_with_non_finite_gradients_is_skipped(tmp_path):
