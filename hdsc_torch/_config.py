@@ -133,7 +133,8 @@ class Registry:
         self._classes: dict[str, type] = {}
 
     def register(self, cls: type) -> None:
-        self._classes[qualified_name(cls)] = cls
+        if not cls.__name__.startswith("_"):  # a private helper base is not a class a config names
+            self._classes[qualified_name(cls)] = cls
 
     def names(self) -> list[str]:
         """The bare names of the classes defined so far, sorted (for messages)."""
@@ -143,6 +144,11 @@ class Registry:
         """The class a config's `class` entry names (see the class docstring), or a ConfigError."""
         if not isinstance(name, str) or not name:
             raise ConfigError(f"{self.kind}: 'class' must be a class name, got {name!r}")
+        if not all(part.isidentifier() for part in name.split(".")):
+            raise ConfigError(
+                f"{self.kind}: 'class' must be a class name or an import path such as 'my_module.MySystem' "
+                f"(dotted Python identifiers, no file path), got {name!r}"
+            )
         if "." not in name:
             matches = sorted(
                 (q for q, c in self._classes.items() if c.__name__ == name), key=lambda q: q.lower()
@@ -158,21 +164,46 @@ class Registry:
                     "name it by its qualified name"
                 )
             return self._classes[matches[0]]
-        if name in self._classes:
-            return self._classes[name]
+        found = self._lookup(name)
+        if found is not None:
+            return found
         module = name.rsplit(".", 1)[0]
         if not _IMPORTS_ALLOWED.get():
+            imported = _imported_prefix(name)
+            if imported is not None:
+                raise ConfigError(
+                    f"{self.kind} {name!r} is not defined: its module {imported!r} is imported but defines "
+                    f"no {self.kind} of that name (a {self.kind} subclasses the family's base class)"
+                )
             raise ConfigError(
                 f"{self.kind} {name!r} is not defined, and its module {module!r} is not imported: import it "
                 "before loading (or pass it in modules=[...]); a file never imports a module itself"
             )
         _import(self.kind, name)
-        if name not in self._classes:
+        found = self._lookup(name)
+        if found is None:
             raise ConfigError(
                 f"{self.kind} {name!r}: module {module!r} was imported but defines no {self.kind} of that "
                 f"name (a {self.kind} subclasses the family's base class)"
             )
-        return self._classes[name]
+        return found
+
+    def _lookup(self, name: str) -> type | None:
+        """The defined class that the dotted `name` denotes: its qualified name, or an import path through
+        an imported module that re-exports it (`hdsc_torch.systems.Unicycle`, `my_package.MySystem`),
+        read from the modules' and classes' own `__dict__`s (no attribute hook runs); else None."""
+        if name in self._classes:
+            return self._classes[name]
+        parts = name.split(".")
+        for cut in range(len(parts) - 1, 0, -1):
+            obj: Any = sys.modules.get(".".join(parts[:cut]))
+            if obj is None:
+                continue
+            for attr in parts[cut:]:
+                obj = vars(obj).get(attr) if hasattr(obj, "__dict__") else None
+            if isinstance(obj, type) and self._classes.get(qualified_name(obj)) is obj:
+                return obj
+        return None
 
     def build(self, config: dict[str, Any], **extra: Any) -> Any:
         check_keys(self.kind, config, {"class", "kwargs"}, required=("class",))
@@ -205,22 +236,42 @@ def _import(kind: str, name: str) -> None:
                 importlib.import_module(module)
             return
         except ModuleNotFoundError as err:
-            if err.name is None or not module.startswith(err.name):
+            if err.name is None or not (err.name == module or module.startswith(err.name + ".")):
                 raise  # the module exists, and an import inside it failed: the user's error, shown as is
     raise ConfigError(
         f"{kind} {name!r}: no module {'.'.join(parts[:-1])!r} on the Python path or in {_SEARCH_PATH or '[]'}"
     )
 
 
+def _imported_prefix(name: str) -> str | None:
+    """The longest module prefix of the dotted `name` that is imported (in `sys.modules`), or None."""
+    parts = name.split(".")
+    for cut in range(len(parts) - 1, 0, -1):
+        if ".".join(parts[:cut]) in sys.modules:
+            return ".".join(parts[:cut])
+    return None
+
+
 @contextlib.contextmanager
 def _search_path() -> Iterator[None]:
+    """`add_search_path`'s directories at the end of `sys.path` while a config's module is imported. The one
+    a module was imported from stays there (still after `sys.path`): the module's own later imports of its
+    neighbours, and processes that unpickle its objects (spawned workers inherit `sys.path`), find it."""
     added = [d for d in _SEARCH_PATH if d not in sys.path]
+    before = set(sys.modules)
     sys.path.extend(added)
     try:
         yield
     finally:
+        used = set()
+        for module in set(sys.modules) - before:
+            spec = getattr(sys.modules[module], "__spec__", None)
+            if "." in module or spec is None or not spec.has_location or not spec.origin:
+                continue  # only a top-level module (or package) is found in a search directory
+            found = Path(spec.origin).resolve().parent
+            used.add(str(found.parent if spec.submodule_search_locations is not None else found))
         for d in added:
-            if d in sys.path:
+            if d in sys.path and d not in used:
                 sys.path.remove(d)
 
 

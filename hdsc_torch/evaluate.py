@@ -88,7 +88,9 @@ def _main(argv: list[str]) -> dict[str, Any]:
         layer = load_safety_layer(args.layer)
         _check_same_world(args.layer, layer, world.layer)
         experiment = Experiment.from_config(config, layer)
-    n = args.trajectories or (config.get("data") or {}).get("test_episodes", 1000)
+    n = args.trajectories
+    if n is None:
+        n = (config.get("data") or {}).get("test_episodes", 1000)
     roll, metrics = experiment.held_out(n, progress=None, monitor=monitor)
     metrics = {
         "name": args.config.stem,

@@ -62,6 +62,7 @@ TRAINING_KEYS = frozenset(
         "state_grad_clip",
         "causal_safety",
         "figure_trajectories",
+        "max_skipped_steps",
     }
 )
 #: held-out episode ids start here (validation) and at twice this (test)

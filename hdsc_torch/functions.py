@@ -28,14 +28,46 @@ _FUNCTIONS = Registry("state function")
 
 
 class StateFunction(Described, nn.Module):
-    """A scalar function of the state, (B, n) → (B,), with a plain-data `config`."""
+    """A scalar function of the state, (B, n) → (B,), with a plain-data `config`.
+
+    A subclass implements `forward(x: (B, n)) -> (B,)` in the dtype of x (differentiable: the towers take
+    its derivatives with autograd), takes its parameters as constructor keyword arguments stored as
+    attributes of the same names (so that `config` can describe it), and may override `check_state_dim`.
+    """
 
     _registry = _FUNCTIONS
+
+    def check_state_dim(self, n: int) -> None:
+        """Raise ValueError unless the function can act on states of dimension n (called when a tower is
+        built from a config, before anything is evaluated)."""
 
 
 def build_function(config: dict[str, Any]) -> StateFunction:
     """Rebuild a `StateFunction` from its `StateFunction.config`."""
     return _FUNCTIONS.build(config)
+
+
+def _dims(dims: Sequence[int]) -> list[int]:
+    """State indices: distinct ints ≥ 0 (a negative one would silently count from the end of x)."""
+    if isinstance(dims, str) or not isinstance(dims, Sequence) or not dims:
+        raise ValueError(f"dims must be a non-empty list of state indices, got {dims!r}")
+    if not all(isinstance(d, int) and not isinstance(d, bool) and d >= 0 for d in dims):
+        raise ValueError(f"dims must hold state indices >= 0, got {list(dims)!r}")
+    if len(set(dims)) != len(dims):
+        raise ValueError(f"dims must not repeat an index, got {list(dims)!r}")
+    return list(dims)
+
+
+class _OnDims(StateFunction):
+    """A function of the state components x_I, I = `self.dims`."""
+
+    dims: list[int]
+
+    def check_state_dim(self, n: int) -> None:
+        if max(self.dims) >= n:
+            raise ValueError(
+                f"{type(self).__name__}: dims {self.dims} must index the state, 0 … {n - 1} (n = {n})"
+            )
 
 
 def _vector(name: str, value: Sequence[float], size: int | None = None) -> list[float]:
@@ -48,7 +80,7 @@ def _vector(name: str, value: Sequence[float], size: int | None = None) -> list[
     return values
 
 
-class Ball(StateFunction):
+class Ball(_OnDims):
     """h(x) = ±(‖x_I − c‖² − r²): keep the state outside (an obstacle) or inside a ball."""
 
     def __init__(
@@ -59,7 +91,7 @@ class Ball(StateFunction):
         safe: Literal["outside", "inside"] = "outside",
     ):
         super().__init__()
-        self.dims = [int(d) for d in dims]
+        self.dims = _dims(dims)
         self.center = _vector("center", center, len(self.dims))
         if not float(radius) > 0:
             raise ValueError(f"radius must be > 0, got {radius}")
@@ -74,12 +106,12 @@ class Ball(StateFunction):
         return value if self.safe == "outside" else -value
 
 
-class QuadraticLyapunov(StateFunction):
+class QuadraticLyapunov(_OnDims):
     """V_0(x) = w ‖x_I − g‖²."""
 
     def __init__(self, goal: Sequence[float], dims: Sequence[int] = (0, 1), weight: float = 0.5):
         super().__init__()
-        self.dims = [int(d) for d in dims]
+        self.dims = _dims(dims)
         self.goal = _vector("goal", goal, len(self.dims))
         if not float(weight) > 0:
             raise ValueError(f"weight must be > 0, got {weight}")

@@ -680,6 +680,7 @@ def build_tower(config: dict, system: ControlAffineSDE) -> BarrierTower | HOCBFT
     elif isinstance(class_k, dict):
         class_k = build_class_k(class_k, dtype)
     function = build_function(config["function"])
+    function.check_state_dim(system.state_dim)
     common: dict = {"dtype": dtype}
     if config.get("probe") is not None:
         common["probe"] = config["probe"]
