@@ -446,14 +446,7 @@ def test_a_step_with_non_finite_gradients_is_skipped(tmp_path):
     from hdsc_torch.training import EpisodeData
 
     m = chain_learner()
-    original = m.loss_terms
-
-    def poisoned(traj):
-        terms = original(traj)
-        terms["total"] = terms["total"] + 0.0 * torch.sqrt(-m.experiment.layer.lyapunov.d.abs() - 1.0)
-        return terms
-
-    m.loss_terms = poisoned
+    _poison(m)
     before = {k: v.clone() for k, v in m.state_dict().items()}
     logged = {}
 
@@ -475,6 +468,74 @@ def test_a_step_with_non_finite_gradients_is_skipped(tmp_path):
     assert trainer.global_step == 0
     assert all(torch.equal(v, m.state_dict()[k]) for k, v in before.items())
     assert logged["train/skipped_step"] == 1.0 and logged["train/nonfinite_grads"] > 0
+
+
+def _poison(m):
+    """Make every step's gradient NaN (the loss value stays finite)."""
+    original = m.loss_terms
+
+    def poisoned(traj):
+        terms = original(traj)
+        terms["total"] = terms["total"] + 0.0 * torch.sqrt(-m.experiment.layer.lyapunov.d.abs() - 1.0)
+        return terms
+
+    m.loss_terms = poisoned
+
+
+def test_a_run_whose_every_step_is_non_finite_stops_with_its_checkpoint_intact(tmp_path):
+    """Every step non-finite: after `max_skipped_steps` in a row the run stops with TrainingStoppedError
+    naming the non-finite gradients; last.ckpt was written first, loads, and holds the initial parameters;
+    it does not run on (a skipped step does not count toward max_steps: without the stop, it never ends)."""
+    import pytorch_lightning as pl
+    from pytorch_lightning.callbacks import ModelCheckpoint
+
+    from hdsc_torch.training import EpisodeData, TrainingStoppedError
+
+    m = chain_learner(max_skipped_steps=3)
+    _poison(m)
+    before = {k: v.clone() for k, v in m.state_dict().items()}
+    trainer = pl.Trainer(
+        max_steps=5,
+        max_epochs=-1,
+        logger=False,
+        enable_progress_bar=False,
+        limit_val_batches=0,
+        callbacks=[ModelCheckpoint(dirpath=tmp_path / "checkpoints")],
+        default_root_dir=tmp_path,
+    )
+    data = EpisodeData(batch_size=2, train_episodes=100, val_episodes=2, test_episodes=2)
+    with pytest.raises(TrainingStoppedError, match=r"3 consecutive steps were skipped.*non-finite gradients"):
+        trainer.fit(m, datamodule=data)
+    saved = torch.load(tmp_path / "checkpoints" / "last.ckpt", weights_only=False)
+    assert saved["global_step"] == 0
+    for key, value in before.items():
+        assert torch.equal(saved["state_dict"][key], value), key
+
+
+def test_a_step_that_would_overflow_a_gain_is_undone_and_named(tmp_path):
+    """lr = 1e4 on log-gains: exp overflows after one Adam step; the step is undone (the parameters stay
+    finite, as before) and, repeated, stops the run with a message that names the gain and lr."""
+    import pytorch_lightning as pl
+
+    from hdsc_torch.training import EpisodeData, TrainingStoppedError
+
+    m = chain_learner(lr=1e4, max_skipped_steps=2)
+    before = {k: v.clone() for k, v in m.state_dict().items()}
+    trainer = pl.Trainer(
+        max_steps=5,
+        logger=False,
+        enable_checkpointing=False,
+        enable_progress_bar=False,
+        limit_val_batches=0,
+        default_root_dir=tmp_path,
+    )
+    data = EpisodeData(batch_size=2, train_episodes=100, val_episodes=2, test_episodes=2)
+    with pytest.raises(
+        TrainingStoppedError, match=r"would have made .*log_.* non-finite .*model\.lr = 10000"
+    ):
+        trainer.fit(m, datamodule=data)
+    for key, value in before.items():
+        assert torch.equal(m.state_dict()[key], value), key
 
 
 def test_mode_b_trains_a_policy_against_a_frozen_layer(tmp_path):
@@ -577,3 +638,34 @@ def test_fit_with_a_relative_degree_one_lyapunov_tower_exports_a_layer(tmp_path)
     path.write_text(yaml.safe_dump(config))
     train.main(["fit", "--config", str(path), "--trainer.default_root_dir", str(tmp_path)])
     assert (tmp_path / "checkpoints" / "safety_layer.pt").is_file()
+
+
+def test_an_explicit_checkpoint_keeps_the_config_and_command_line_settings(tmp_path):
+    """`--ckpt_path <file>` resumes the weights with the settings given now (T, lr), not the checkpoint's
+    saved hyperparameters; a checkpoint of another structure (a barrier fewer) is refused by name."""
+    first = subprocess.run(
+        fit_command(tmp_path / "a", "--trainer.max_steps", "3"), cwd=ROOT, capture_output=True, text=True
+    )
+    assert first.returncode == 0, first.stderr[-3000:]
+    ckpt = tmp_path / "a" / "checkpoints" / "last.ckpt"
+    cmd = fit_command(
+        tmp_path / "b", "--trainer.max_steps", "6", "--model.T", "0.5", "--model.lr", "0.02", "--ckpt_path"
+    )
+    out = subprocess.run([*cmd, str(ckpt)], cwd=ROOT, capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr[-3000:]
+    resumed = torch.load(tmp_path / "b" / "checkpoints" / "last.ckpt", weights_only=False)
+    assert resumed["global_step"] == 6
+    assert resumed["hyper_parameters"]["T"] == 0.5
+    assert [g["lr"] for g in resumed["optimizer_states"][0]["param_groups"]] == [0.02]
+    config = load_config(SMOKE)
+    del config["model"]["layer"]["barriers"][2]
+    fewer = tmp_path / "fewer.yaml"
+    fewer.write_text(yaml.safe_dump(config))
+    cmd = [sys.executable, "train.py", "fit", "--config", str(fewer), "--trainer.default_root_dir"]
+    out = subprocess.run(
+        [*cmd, str(tmp_path / "c"), "--ckpt_path", str(ckpt)], cwd=ROOT, capture_output=True, text=True
+    )
+    assert out.returncode == 2, out.stderr[-3000:]
+    assert "the checkpoint does not fit the configured model" in out.stderr
+    assert "layer.barriers.2" in out.stderr
+    assert "Traceback" not in out.stderr
