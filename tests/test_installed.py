@@ -11,7 +11,8 @@ configured index.
 
 Then, with the working directory a scratch folder that holds only `my_system.py` (a cart on a rail: a
 double integrator in SI units, the control a force in newtons; a wall as a `StateFunction` of the user's,
-r_b = 2; a sliding-surface Lyapunov function, r_l = 1) and `my.yaml`, it runs `hdsc-train fit`,
+r_b = 2, one of its class-K functions the user's own; a sliding-surface Lyapunov function, r_l = 1; a PD
+controller of the user's as u_ref) and `my.yaml`, it runs `hdsc-train fit`,
 `validate --ckpt_path last`, `test --ckpt_path last`, `hdsc-evaluate --layer` and `hdsc-compare`, and a
 tiny `hdsc-train fit` of the packaged default config with no `--config` from yet another directory. Each
 command must exit 0 and write its results with finite numbers. The times of the install and of each
@@ -46,6 +47,8 @@ MY_SYSTEM = '''
 
 import torch
 
+from hdsc_torch.classk import ClassK
+from hdsc_torch.controllers import NominalController
 from hdsc_torch.functions import StateFunction
 from hdsc_torch.systems import ControlAffineSDE
 
@@ -92,6 +95,30 @@ class Sliding(StateFunction):
 
     def forward(self, x):
         return 0.5 * (x[:, 1] + self.lam * (x[:, 0] - self.goal)) ** 2
+
+
+class Soft(ClassK):
+    """alpha(s) = k s + c s^2."""
+
+    gain_names = ("k", "c")
+
+    def __init__(self, k: float = 1.0, c: float = 0.1, *, dtype: torch.dtype = torch.float64):
+        super().__init__(dtype=dtype, k=k, c=c)
+
+    @staticmethod
+    def formula(s, *, k, c):
+        return k * s + c * s**2
+
+
+class PD(NominalController):
+    """F = kp (goal - p) - kd v (N): drives to the goal, knows nothing of the wall."""
+
+    def __init__(self, goal: float = 1.5, kp: float = 20.0, kd: float = 15.0):
+        super().__init__()
+        self.goal, self.kp, self.kd = float(goal), float(kp), float(kd)
+
+    def forward(self, x):
+        return (self.kp * (self.goal - x[:, 0]) - self.kd * x[:, 1])[:, None]
 '''
 
 MY_CONFIG = """
@@ -112,7 +139,7 @@ model:
       - function: {class: my_system.Wall, kwargs: {limit: 2.0}}
         relative_degree: 2
         gamma: [1.0, 1.0]
-        alpha: [2.0, 2.0]
+        alpha: [{class: my_system.Soft, kwargs: {k: 2.0, c: 0.5}}, 2.0]
     lyapunov:
       function: {class: my_system.Sliding, kwargs: {goal: 1.5, lam: 1.0}}
       relative_degree: 1
@@ -123,6 +150,7 @@ model:
     u_lo: [-50.0]
     u_hi: [50.0]
   task: {target: [1.5], dims: [0], tolerance: 0.2}
+  nominal: {class: my_system.PD, kwargs: {goal: 1.5, kp: 20.0, kd: 15.0}}
   x0: [0.0, 0.0]
   x0_spread: [0.05, 0.05]
   T: 0.3
@@ -311,6 +339,9 @@ def test_user_system_through_every_command(installed):
     assert config["system"]["class"] == "my_system.Cart"
     assert config["barriers"][0]["function"]["class"] == "my_system.Wall"
     assert config["lyapunov"]["function"]["class"] == "my_system.Sliding"
+    assert config["barriers"][0]["class_k"][0]["class"] == "my_system.Soft"
+    hparams = next((work / "runs" / "my" / "lightning_logs").glob("*/hparams.yaml")).read_text()
+    assert "my_system.PD" in hparams
     for key, value in payload["state_dict"].items():
         if value.is_floating_point() and not key.endswith(("u_lo", "u_hi")):
             assert torch.isfinite(value).all(), key
