@@ -28,14 +28,20 @@ import yaml
 from hdsc_torch._config import ConfigError
 from hdsc_torch._errors import console, run_command
 from hdsc_torch.experiment import Experiment, load_config, set_dotted, summary, write_outputs
+from hdsc_torch.functions import StateFunction, build_function
 from hdsc_torch.layer import SafetyLayer, load_safety_layer
+from hdsc_torch.systems.base import build_system
 
 
-def _check_same_world(path: Path, layer: SafetyLayer, world: SafetyLayer) -> None:
-    """A layer file evaluated in a config's world: the same system class (else a ConfigError), and a
-    warning where its model's constants or its barriers differ from the config's (violations are counted
-    against the config's barriers, the world's obstacles; the layer still acts on its own model)."""
-    mine, theirs = layer.system.config(), world.system.config()
+def _world_barriers(path: Path, layer: SafetyLayer, config: dict[str, Any]) -> list[StateFunction]:
+    """The config's barrier functions h_j (the world's obstacles), against which a layer file is measured.
+
+    The layer must be for the config's system class (else a ConfigError); where its model's constants or
+    its barriers differ from the config's, a warning says so (the layer still acts on its own model, and
+    violations are counted against the config's barriers)."""
+    section = config["model"].get("layer") or {}
+    system = build_system(section.get("system") or {})
+    mine, theirs = layer.system.config(), system.config()
     if mine["class"] != theirs["class"]:
         raise ConfigError(
             f"--layer {path} is a layer for the system {mine['class']}, but the config's system is "
@@ -47,14 +53,18 @@ def _check_same_world(path: Path, layer: SafetyLayer, world: SafetyLayer) -> Non
             f"{theirs['kwargs']}; the closed loop runs the layer's model",
             stacklevel=2,
         )
+    entries = section.get("barriers") or []
+    world = [build_function(entry["function"]) for entry in entries]
+    for h in world:
+        h.check_state_dim(system.state_dim)
     ours = [t.function.config() for t in layer.barriers]
-    config_barriers = [t.function.config() for t in world.barriers]
-    if ours != config_barriers:
+    if ours != [h.config() for h in world]:
         warnings.warn(
-            f"--layer {path}: its {len(ours)} barrier function(s) differ from the config's "
-            f"{len(config_barriers)}; violations are counted against the config's barriers",
+            f"--layer {path}: its {len(ours)} barrier function(s) differ from the config's {len(world)}; "
+            "violations are counted against the config's barriers",
             stacklevel=2,
         )
+    return world
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
@@ -80,13 +90,12 @@ def _main(argv: list[str]) -> dict[str, Any]:
         if not sep:
             parser.error(f"--set must be KEY=VALUE, got {item!r}")
         set_dotted(config, key, yaml.safe_load(value))
-    world = Experiment.from_config(config)
-    monitor = [t.function for t in world.layer.barriers]
     if args.layer is None:
-        experiment = world
+        experiment = Experiment.from_config(config)
+        monitor = [t.function for t in experiment.layer.barriers]
     else:
         layer = load_safety_layer(args.layer)
-        _check_same_world(args.layer, layer, world.layer)
+        monitor = _world_barriers(args.layer, layer, config)
         experiment = Experiment.from_config(config, layer)
     n = args.trajectories
     if n is None:

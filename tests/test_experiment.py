@@ -140,3 +140,28 @@ def test_set_dotted_reaches_every_list_element_and_rejects_unknown_paths():
     assert config["model"]["layer"]["barriers"][0]["gamma"] == [2.0, 3.0]
     with pytest.raises(ValueError, match="no entry 'lyapunovv'"):
         set_dotted(config, "model.layer.lyapunovv.d", 1.0)
+
+
+def test_evaluate_a_layer_file_counts_violations_against_the_config_s_barriers(tmp_path):
+    """`hdsc-evaluate --config B --layer A.pt`, B = A's obstacles plus one on the car's path that A's layer
+    does not know: the trajectories that enter it are counted (20/20 here), with a warning that the
+    barriers differ; metrics.json records the barriers counted. Against A itself, 0/20."""
+    import yaml
+
+    from hdsc_torch import SafetyLayer
+
+    config = yaml.safe_load((CONFIGS / "smoke.yaml").read_text())
+    SafetyLayer.from_config(config["model"]["layer"]).save(tmp_path / "A.pt")
+    common = ["--layer", str(tmp_path / "A.pt"), "--trajectories", "20"]
+    own = evaluate(["--config", str(CONFIGS / "smoke.yaml"), *common, "--output", str(tmp_path / "a")])
+    assert own["violations"]["count"] == 0
+    world = copy.deepcopy(config)
+    extra = copy.deepcopy(world["model"]["layer"]["barriers"][0])
+    extra["function"]["kwargs"].update(center=[-0.15, 0.6], radius=0.1)  # on the path at t ≈ 0.5 s
+    world["model"]["layer"]["barriers"].append(extra)
+    (tmp_path / "B.yaml").write_text(yaml.safe_dump(world))
+    with pytest.warns(UserWarning, match="violations are counted against the config's barriers"):
+        metrics = evaluate(["--config", str(tmp_path / "B.yaml"), *common, "--output", str(tmp_path / "b")])
+    assert metrics["violations"]["count"] == 20
+    assert len(metrics["violations_counted_against"]) == 4
+    assert metrics["violations_counted_against"][-1]["kwargs"]["center"] == [-0.15, 0.6]
