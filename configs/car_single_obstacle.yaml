@@ -1,9 +1,9 @@
 # The paper's 2-D car with one obstacle (paper §VI), r_b = r_l = 2, u_ref = 0 (mode a), learned like the
 # three-obstacle default: `python train.py fit --config configs/car_single_obstacle.yaml` (50 steps, 4 min
 # 22 s on 2 CPU cores: 0/1000 → 989/1000 held-out goals, 0 collisions, 0 infeasible and 0 recovery periods
-# after; with 30 steps it stopped at 573/1000, docs/closed_loop.md §7).
+# after; with 30 steps it stopped at 573/1000, docs/devnotes/closed_loop.md §7).
 # Start (0, 0) heading 0 (along +y) at v0 = 1 m/s (v > 0: steering has no authority at v = 0); goal (4, 4).
-# Q: the paper's diagonal [1000, 10], read as (u_v, u_θ) — docs/closed_loop.md §2. The Lyapunov margin
+# Q: the paper's diagonal [1000, 10], read as (u_v, u_θ) — docs/devnotes/closed_loop.md §2. The Lyapunov margin
 # starts at d = 0, with which no car reaches the goal; hand-set, d = −2 reaches it in 1000/1000
 # (`python -m hdsc_torch.evaluate --config configs/car_single_obstacle.yaml --set model.layer.lyapunov.d=-2.0`).
 seed_everything: 0

@@ -1,13 +1,13 @@
 # The paper's 2-D car with three obstacles (paper §VI), learned: `python train.py fit` (the default).
 # One barrier tower and one hard QP row per obstacle; the safe set is their intersection (docs/theory.md
 # §9.2); r_b = r_l = 2; u_ref = 0 (the paper's problem, mode a). Start (0, 0) heading 0 (+y) at v0 = 1 m/s.
-# Q: the paper's diagonal [1000, 10], read as (u_v, u_θ) — docs/closed_loop.md §2.
+# Q: the paper's diagonal [1000, 10], read as (u_v, u_θ) — docs/devnotes/closed_loop.md §2.
 # The Lyapunov margin starts at the deliberately poor d = 0: with it no car reaches the goal (0/100 in the
-# sweep of docs/closed_loop.md §3; the before/after table printed at the end of fit measures it on 1,000
+# sweep of docs/devnotes/closed_loop.md §3; the before/after table printed at the end of fit measures it on 1,000
 # held-out episodes). Training learns every gain and d.
 seed_everything: 0
 trainer:
-  max_steps: 20  # 30 steps picked step 20 (best val/objective) on the slower machine of docs/closed_loop.md §7
+  max_steps: 20  # 30 steps picked step 20 (best val/objective) on the slower machine of docs/devnotes/closed_loop.md §7
   val_check_interval: 10
   check_val_every_n_epoch: null
   num_sanity_val_steps: 0
@@ -49,7 +49,7 @@ model:
   dt: 0.01
   lr: 0.1
   state_grad_clip: 0.1  # per-trajectory clip of the gradient into each state (hdsc_torch.sim.Backprop)
-  causal_safety: true  # safety terms judge the visited states at fixed gains (docs/closed_loop.md §7)
+  causal_safety: true  # safety terms judge the visited states at fixed gains (docs/devnotes/closed_loop.md §7)
   checkpoint_every: null  # the whole 8 s graph: about 1 GB at batch 32, and 3× faster than checkpointing
 data:
   batch_size: 32

@@ -2,7 +2,7 @@
 # toward (4, 4), drive at up to 1.5 m/s; alone it collides in 1000/1000 paths) gives u_ref; the layer has
 # the three barrier towers (r_b = 2) and no Lyapunov tower, so it changes the nominal control only where a
 # barrier row requires it. Evaluate: `python -m hdsc_torch.evaluate --config configs/car_three_obstacles_filter.yaml`
-# (0/1000 collisions, 1000/1000 goals: docs/closed_loop.md §1). `fit` tunes the barrier gains around it
+# (0/1000 collisions, 1000/1000 goals: docs/devnotes/closed_loop.md §1). `fit` tunes the barrier gains around it
 # (2.5 min: time to goal 4.51 → 4.12 s, but infeasible/recovery periods 22/69 → 46/136 of 800,000; §7).
 seed_everything: 0
 trainer:

@@ -3,7 +3,7 @@
 # reference`), on a 10 s horizon (the held-out metrics fit prints are at 10 s; the comparison suite
 # measures the learned layer at 20 s). `python train.py fit --config configs/elastic_arm_learn.yaml`
 # (17 minutes on 2 CPU cores). With u_ref = 0 it learns nothing useful: 0/1000 goals before and after
-# (docs/closed_loop.md §9); the arm needs a reference controller, mode (b) (configs/elastic_arm_policy.yaml).
+# (docs/devnotes/closed_loop.md §9); the arm needs a reference controller, mode (b) (configs/elastic_arm_policy.yaml).
 seed_everything: 0
 trainer:
   max_steps: 12

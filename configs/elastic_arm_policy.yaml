@@ -3,7 +3,7 @@
 # hand-set gains of the comparison (γ = α = υ = β = 1, d = 1, `lyapunov_fallback: reference`), on a 10 s
 # horizon (the held-out metrics fit prints are at 10 s; the comparison suite measures it at 20 s).
 # `python train.py fit --config configs/elastic_arm_policy.yaml` (40 minutes on 2 CPU cores, about 70 s per
-# step; it exported its best validation step, 20: 236/1000 held-out goals at 10 s, docs/closed_loop.md §9).
+# step; it exported its best validation step, 20: 236/1000 held-out goals at 10 s, docs/devnotes/closed_loop.md §9).
 seed_everything: 0
 trainer:
   max_steps: 30

@@ -4,7 +4,7 @@
 # sigma = 0.05 (the paper's). d = 1000 and Q = I as in the paper; the torque bounds are ours.
 # With d = 1000 the Lyapunov row is inactive at rest (c = 1000, |e| ≈ 3e-15 with unit weights): with
 # u_ref = 0 the QP returns u ≈ 0 and the pendulum stays at rest, safe and short of its goal
-# (docs/closed_loop.md §5: from rest no d or decay makes the tower ask for progress). 60 s are 6,000
+# (docs/devnotes/closed_loop.md §5: from rest no d or decay makes the tower ask for progress). 60 s are 6,000
 # control periods, each integrated in 4 RK4 sub-steps (ElasticTwoLink.max_step(): explicit Euler at
 # 0.01 s diverges on the spring-motor modes). A training step rolls out 6,000 periods with gradients,
 # checkpointed in windows of 500 (memory of one window): minutes per step on 2 CPU cores.

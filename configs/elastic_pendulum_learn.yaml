@@ -1,6 +1,6 @@
 # Learning the pendulum's gains (mode a, u_ref = 0): the paper's two-link elastic pendulum of
 # configs/elastic_pendulum.yaml, started from the hand-set gains of the comparison (γ = α = υ = β = 1,
-# d = 1, `lyapunov_fallback: reference`; docs/closed_loop.md §5), trained on a 20 s horizon (the swing
+# d = 1, `lyapunov_fallback: reference`; docs/devnotes/closed_loop.md §5), trained on a 20 s horizon (the swing
 # takes about 5 s; the held-out metrics printed by fit are at 20 s, the comparison suite measures the
 # learned layer at the paper's 60 s). `python train.py fit --config configs/elastic_pendulum_learn.yaml`.
 seed_everything: 0

@@ -5,7 +5,7 @@
 # (the held-out metrics fit prints are at 10 s; the comparison suite measures the layer at the paper's 60 s).
 # `python train.py fit --config configs/elastic_pendulum_policy.yaml` (21 minutes on 2 CPU cores; it exports
 # its best validation step, 20). The policy reaches the goal's neighbourhood but oscillates about it rather than
-# coming to rest there (docs/closed_loop.md §8).
+# coming to rest there (docs/devnotes/closed_loop.md §8).
 seed_everything: 0
 trainer:
   max_steps: 30

@@ -271,7 +271,7 @@ class SafetyLearner(pl.LightningModule):
         The same values as the rollout's own terms; for k ≥ 1 the gradient reaches θ only through x_k and
         u_k. At a fixed state every level grows with α_i and the top row's box shortfall shrinks (measured
         at the infeasible states of the learned three-obstacle car: ∂(violation)/∂log α_0 ≈ −175 … −200,
-        docs/closed_loop.md §7), so the rollout's own terms ask for larger α, which makes the car approach
+        docs/devnotes/closed_loop.md §7), so the rollout's own terms ask for larger α, which makes the car approach
         faster and meet more such states; judged at fixed gains they can only ask the closed loop to avoid
         them. At x_0 the direct term is the right one: only the gains can keep x_0 inside ∩C_i (a frozen
         judge let a run move x_0 out of C_1 of the first obstacle). One batched tower evaluation at the

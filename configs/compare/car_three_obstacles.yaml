@@ -2,7 +2,7 @@
 # (u_θ, u_v), p = 1000, σ = 0.1 on θ and v, box u_θ ∈ [−10, 10], u_v ∈ [−3, 3]), five controllers on the
 # same 1,000 held-out episodes, all measured against the three obstacles:
 #   python -m hdsc_torch.compare --suite configs/compare/car_three_obstacles.yaml
-# The hand-set controllers use the CLF margin d = −2 (docs/closed_loop.md §3); the learned ones need
+# The hand-set controllers use the CLF margin d = −2 (docs/devnotes/closed_loop.md §3); the learned ones need
 # `python train.py fit` (mode a) and `python train.py fit --config configs/car_three_obstacles_policy.yaml`
 # (mode b) first (scripts/results.py runs them when their files are missing).
 experiment: ../car_three_obstacles.yaml

@@ -4,7 +4,7 @@
 #   python -m hdsc_torch.compare --suite configs/compare/elastic_pendulum.yaml
 # d = 1 makes the CLF ask for progress (with the paper's d = 1000 the row is inactive and the pendulum
 # stays at rest: the last controller); where the Lyapunov tower leaves its domain the QP stays closest
-# to u_ref = 0 (`lyapunov_fallback: reference`, docs/closed_loop.md §5).
+# to u_ref = 0 (`lyapunov_fallback: reference`, docs/devnotes/closed_loop.md §5).
 experiment: ../elastic_pendulum.yaml
 trajectories: 1000
 controllers:
