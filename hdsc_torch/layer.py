@@ -29,13 +29,22 @@ tower's domain (all its levels > 0). Per sample:
 layer reports it per sample (`feasible = False`, never NaN) and, by `mode`:
 
 * `"elastic"` (default): those samples are solved again with every barrier row softened by its own
-  slack s_k, `(a_k + b_kᵀu)/‖(a_k, b_k)‖ + s_k ≥ 0`, penalised by `½ ρ Σ s_k²` with
-  ρ = `elastic_weight` × max diag Q (large); the returned `barrier_violation` (B, K) =
-  max(0, −(a_k + b_kᵀu)) says by how much each row is broken and is what training penalises;
+  slack s_k, `(a_k + b_kᵀu)/‖(a_k + b_kᵀc, r ⊙ b_k)‖ + s_k ≥ 0` (normalised in box units, below),
+  penalised by `½ ρ Σ s_k²` with ρ = `elastic_weight` × max diag RQR (large); the returned
+  `barrier_violation` (B, K) = max(0, −(a_k + b_kᵀu)) says by how much each row is broken and is what
+  training penalises;
 * `"strict"`: raise `InfeasibleQPError` naming the sample indices.
 
-`solve` and `forward` never raise on a finite state of the right shape in the elastic mode: being out of
-a domain, recovering and being infeasible are per-sample flags of `SafetyResult`.
+**Units.** The QP is solved in box units, u = c + r ⊙ û (c the box centre, r its half-width; c = 0,
+r = Q_ii^{−½} for a control with an infinite bound), so that its conditioning and its safeguards do not
+depend on the units of u (`docs/theory.md` §5). Two safeguards remain, reported per sample where they bind
+(`SafetyResult.slack_weight_capped`, `SafetyResult.target_scaled`).
+
+**The promise.** `solve` and `forward` never raise on a finite state of the right shape in the elastic
+mode: being out of a domain, recovering and being infeasible are per-sample flags of `SafetyResult`. For
+any finite x and u_ref (any real dtype, any magnitude up to the float64 maximum) u is finite and within the
+box, and `certified` is True only where a final check finds that the returned u satisfies every hard row
+(to `ROW_TOL`) and the box.
 """
 
 from __future__ import annotations
@@ -62,14 +71,29 @@ LyapunovFallback = Literal["recover", "reference"]
 
 FILE_FORMAT = "hdsc_torch.SafetyLayer"
 FILE_VERSION = 1
-#: The δ weight p s² (in the scaled variable δ̂, see `_lyapunov_row`) is capped at this multiple of the largest
-#: control weight. Past it the QP is lexicographic in effect (minimise δ first), the multipliers grow with the
-#: weight, and the active-set tolerance, which has a term 1000ε‖λ‖₁ (`hdsc_torch.qp._rowspace`), loosens every
-#: row with them, the hard barrier rows included. Measured on 20,000 random car states (the single-obstacle
-#: config): worst normalised barrier-row violation 9.6e−8 with a cap of 1e8, 1.5e−9 with 1e6, 5e−11 with 1e4.
-#: Where the cap binds (‖(e, c)‖ ≳ 30 with p = 1000, near the edge of the Lyapunov domain, where υ/χ → ∞)
-#: the slack costs at least a million times the largest control weight.
-_MAX_WEIGHT_RATIO = 1e6
+#: The QP is solved in box units (`SafetyLayer._box_scale`: u = c + r ⊙ û, Q̃ = RQR / max diag RQR), so that
+#: nothing below depends on the units of u. Two safeguards remain, each reported per sample where it binds:
+#:
+#: * the weight of the scaled Lyapunov slack δ̂ = δ/s, p s² / max diag RQR, is capped at `_MAX_SLACK_WEIGHT`
+#:   (flag `SafetyResult.slack_weight_capped`, set where the cap is below the posed weight and δ > 0). Past it
+#:   the QP is lexicographic in effect (minimise δ first), the multipliers grow with the weight, and the
+#:   active-set tolerance, which has a term 1000ε‖λ‖₁ (`hdsc_torch.qp._rowspace`), loosens every row with
+#:   them, the hard barrier rows included. Measured on 20,000 random car states of each shipped car config
+#:   (speeds 0.002 … 2.2 m/s): worst hard-row violation 1.5e−10 (normalised) with the cap at 1e6, 3e−8 with
+#:   1e8, 5e−6 uncapped. Where it binds, δ costs more than 1e6 times the cost of moving the most expensive
+#:   control across its half-box; the answer moves by O(1/cap) (1.1e−6 of the box in `tests/test_units.py`).
+#: * the target's distance from the box centre, ‖(u_ref − c)/r‖_∞, is capped at `_MAX_TARGET` half-widths
+#:   (flag `SafetyResult.target_scaled`): a farther target is moved toward the centre along its direction. The
+#:   minimiser of a QP over a bounded set is piecewise affine in the target's distance and constant beyond
+#:   its last breakpoint; for targets that far out the answer is that constant (the box vertex or face the
+#:   pull ends at) in all but nearly degenerate cases. Without the cap the row-space solver's residuals carry
+#:   a rounding error of ε times the target's size (a target of 1e16 returned u outside the box).
+_MAX_SLACK_WEIGHT = 1e6
+_MAX_TARGET = 1e4
+#: The final check of every returned control (`SafetyResult.certified`): each hard row, normalised in box
+#: units, (a_k + b_kᵀu) / ‖(a_k + b_kᵀc, r ⊙ b_k)‖ ≥ −(`ROW_TOL` + ε_out Σ_i |b_ki u_i| / ‖…‖), ε_out the unit
+#: roundoff of the returned dtype (the rounding of u to it), and u_lo ≤ u ≤ u_hi exactly.
+ROW_TOL = 1e-8
 #: A component of a recovery direction counts as zero below this fraction of the direction's norm: that
 #: control has no authority over the broken level, and keeps its reference value.
 _AUTHORITY_TOL = 1e-9
@@ -102,12 +126,14 @@ class SafetyResult:
     """One solve of the safety layer for B states, K barrier towers, m controls.
 
     Attributes:
-        u: (B, m) the control, always finite and within the box.
+        u: (B, m) the control, always finite and within the box (checked, and clamped into it in its own
+            dtype), for any finite x and u_ref.
         delta: (B,) the Lyapunov slack δ (zeros where the Lyapunov row is not in the QP).
         feasible: (B,) bool, False where the hard rows in the QP and the box cannot hold together (`u` is
             then the elastic solution).
-        certified: (B,) bool, True where every barrier tower is in its domain and the QP is feasible: `u`
-            satisfies every barrier row (to solver tolerance). Never True on a recovery step.
+        certified: (B,) bool, True where every barrier tower is in its domain, the QP is feasible, and the
+            final check holds: the returned `u` satisfies every barrier row to `ROW_TOL` (normalised in box
+            units, plus the rounding of `u` to its dtype) and the box. Never True on a recovery step.
         recovery: (B,) bool, True where some barrier tower is out of its domain: `u` is the recovery control.
         barrier_in_domain: (B, K) bool, tower k's levels ψ_0 … ψ_{r_b−1} are all > 0 (and finite).
         lyapunov_in_domain: (B,) bool, the Lyapunov levels χ_1 … χ_{r_l−1} are all > 0 (True without one).
@@ -116,6 +142,12 @@ class SafetyResult:
             differentiable, for losses on the levels rather than on γ/ψ.
         a: (B, K), b: (B, K, m) the barrier rows; c: (B,), e: (B, m) the Lyapunov row (None without one).
             As evaluated: meaningful only where the tower is in its domain.
+        check_failed: (B,) bool, the QP was solved as feasible but the returned `u` failed the final check
+            (a numerical failure; `certified` is then False).
+        slack_weight_capped: (B,) bool, the δ weight cap (`_MAX_SLACK_WEIGHT`) changed the QP there: the
+            posed weight p s² exceeds it and δ > 0 (`docs/theory.md` §5).
+        target_scaled: (B,) bool, the QP's target lay more than `_MAX_TARGET` half-widths from the box centre
+            and was moved toward it along its direction (`docs/theory.md` §5).
     """
 
     u: torch.Tensor
@@ -131,6 +163,9 @@ class SafetyResult:
     b: torch.Tensor
     c: torch.Tensor | None
     e: torch.Tensor | None
+    check_failed: torch.Tensor
+    slack_weight_capped: torch.Tensor
+    target_scaled: torch.Tensor
 
     @property
     def in_domain(self) -> torch.Tensor:
@@ -237,15 +272,18 @@ class SafetyLayer(nn.Module):
 
     # -- the control --------------------------------------------------------------------------------
     def forward(self, x: torch.Tensor, u_ref: torch.Tensor | None = None) -> torch.Tensor:
-        """The safe control u (B, m) at states `x` (B, n), in the dtype of `u_ref` (or of `x`)."""
+        """The safe control u (B, m) at states `x` (B, n), in the dtype of a floating `u_ref` (else of x)."""
         return self.solve(x, u_ref).u
 
     def solve(self, x: torch.Tensor, u_ref: torch.Tensor | None = None) -> SafetyResult:
         """Solve the safety QP at `x` (B, n) with reference `u_ref` (B, m) or None (= 0).
 
         `x` and `u_ref` are checked once (shape, finiteness); the towers then run on the checked states.
+        `u_ref` may have any real dtype: floating (the result comes back in it) or integer (converted to
+        float64, never truncated; the result comes back in the dtype of `x`); bool and complex are refused.
+        Any finite magnitude up to the float64 maximum is accepted (`docs/theory.md` §5).
         """
-        out_dtype = x.dtype if u_ref is None else u_ref.dtype
+        out_dtype = _out_dtype(x, u_ref)
         u_ref = self._check_inputs(x, u_ref)
         return self._solve(x, u_ref, out_dtype, traced=False)
 
@@ -283,7 +321,7 @@ class SafetyLayer(nn.Module):
             raise ValueError(
                 f"solve_traced needs prepare_traced(x) first (on device {x.device}), and it must return True"
             )
-        out_dtype = x.dtype if u_ref is None else u_ref.dtype
+        out_dtype = _out_dtype(x, u_ref)
         u_ref = (
             x.new_zeros(x.shape[0], self.system.control_dim, dtype=torch.float64) if u_ref is None else u_ref
         )
@@ -296,7 +334,10 @@ class SafetyLayer(nn.Module):
         recovery = ~rows.in_domain.all(dim=1)
         target = self._target(rows, recovery, u_ref)
         lyapunov_on = rows.lyapunov_in_domain & ~recovery
-        u, delta, feasible = self._solve_qp(rows, lyapunov_on, target, soft=False, traced=traced)
+        # the two safeguards depend on the target and the Lyapunov row only (the same in the elastic problem)
+        u, delta, feasible, heavy, t_scaled = self._solve_qp(
+            rows, lyapunov_on, target, soft=False, traced=traced
+        )
         if traced:
             u, delta = self._elastic_where_infeasible(rows, lyapunov_on, target, u, delta, feasible)
         elif bool((~feasible).any()):
@@ -304,21 +345,22 @@ class SafetyLayer(nn.Module):
             idx = torch.nonzero(bad).flatten()
             if self.mode == "strict":
                 raise InfeasibleQPError(idx.tolist(), x.shape[0])
-            u_el, delta_el, _ = self._solve_qp(_take(rows, idx), lyapunov_on[idx], target[idx], soft=True)
+            u_el, delta_el, _, _, _ = self._solve_qp(
+                _take(rows, idx), lyapunov_on[idx], target[idx], soft=True
+            )
             # the elastic problem is feasible by construction; should the solver still fail, the control
-            # at least respects the actuator bounds (the sample stays flagged infeasible). Either way the
-            # box is exact: the solver's tolerance left a bound exceeded by 1.1e−12 on one CPU, and at an
-            # active bound the QP's derivative in that coordinate is 0, as the clip's is.
+            # at least respects the actuator bounds (the sample stays flagged infeasible).
             u_el = self._clip(u_el)
             u = u.index_put((idx,), u_el)
             delta = delta.index_put((idx,), delta_el)
-        violation = torch.relu(-(rows.a + torch.einsum("bkm,bm->bk", rows.b, u)))
+        u_out, u64, ok = self._final_check(rows, u, out_dtype)
+        violation = torch.relu(-(rows.a + torch.einsum("bkm,bm->bk", rows.b, u64)))
         violation = torch.where(rows.in_domain, violation, torch.zeros_like(violation))
         return SafetyResult(
-            u=u.to(out_dtype),
+            u=u_out,
             delta=delta,
             feasible=feasible,
-            certified=feasible & ~recovery,
+            certified=feasible & ~recovery & ok,
             recovery=recovery,
             barrier_in_domain=rows.in_domain,
             lyapunov_in_domain=rows.lyapunov_in_domain,
@@ -328,7 +370,42 @@ class SafetyLayer(nn.Module):
             b=rows.b,
             c=rows.c,
             e=rows.e,
+            check_failed=feasible & ~ok,
+            slack_weight_capped=heavy & (delta.detach() > 0),
+            target_scaled=t_scaled,
         )
+
+    def _final_check(
+        self, rows: _Rows, u: torch.Tensor, out_dtype: torch.dtype
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The returned control and its check, for every sample (tensor code, no host synchronisation).
+
+        u (float64) goes to `out_dtype`, a non-finite entry (none is expected) is replaced by the box centre
+        (0 where unbounded), and the result is clamped into the box as represented in `out_dtype` (each bound
+        rounded inward; a bound beyond the dtype's range becomes its largest finite value). Then each hard
+        row in its domain is checked at the returned value, normalised in box units, against `ROW_TOL` plus
+        the rounding of u to `out_dtype` (`ROW_TOL`'s comment), and so is the box. Returns (u in `out_dtype`,
+        the same u in float64, ok (B,) bool)."""
+        f64 = torch.float64
+        centre, half, _, _ = self._box_scale()
+        lo, hi = _inward(self.u_lo, out_dtype, -1), _inward(self.u_hi, out_dtype, +1)
+        u_out = u.to(out_dtype)
+        finite = torch.isfinite(u_out)
+        u_out = torch.where(finite, u_out, torch.where(torch.isfinite(centre), centre, 0.0).to(out_dtype))
+        u_out = torch.clamp(u_out, lo, hi)
+        u64 = u_out.to(f64)
+        uc = u64.detach()
+        ok = finite.all(dim=1) & ((uc >= self.u_lo) & (uc <= self.u_hi)).all(dim=1)
+        if rows.a.shape[1]:
+            a1, b1 = _prescaled(rows.a.detach(), rows.b.detach())
+            a_hat, b_hat = a1 + b1 @ centre, b1 * half
+            norm = torch.linalg.vector_norm(torch.cat([b_hat, a_hat[..., None]], dim=-1), dim=-1)
+            norm = norm.clamp_min(1e-300)
+            value = (a_hat + (b_hat * ((uc - centre) / half)[:, None, :]).sum(-1)) / norm
+            rounding = torch.finfo(out_dtype).eps * (b1.abs() * uc.abs()[:, None, :]).sum(-1) / norm
+            held = (value >= -(ROW_TOL + rounding)) | ~rows.in_domain
+            ok = ok & held.all(dim=1)
+        return u_out, u64, ok
 
     def _elastic_where_infeasible(
         self,
@@ -351,7 +428,7 @@ class SafetyLayer(nn.Module):
         ):
             c, e = lyap if lyap else (None, None)
             soft_rows = _Rows(a, b, in_domain, margin, c, e, lyapunov_in_domain)
-            u_el, delta_el, _ = self._solve_qp(soft_rows, lyapunov_on, target, soft=True, traced=True)
+            u_el, delta_el, _, _, _ = self._solve_qp(soft_rows, lyapunov_on, target, soft=True, traced=True)
             return torch.where(feasible[:, None], u, self._clip(u_el)), torch.where(feasible, delta, delta_el)
 
         operands = (rows.a, rows.b, rows.in_domain, rows.margin, rows.lyapunov_in_domain, lyapunov_on, target)
@@ -391,7 +468,8 @@ class SafetyLayer(nn.Module):
         return torch.where(result.barrier_in_domain, capacity, torch.zeros_like(capacity))
 
     def _check_inputs(self, x: torch.Tensor, u_ref: torch.Tensor | None) -> torch.Tensor:
-        """Check x and u_ref with one host synchronisation; return u_ref in float64 (zeros for None)."""
+        """Check x and u_ref with one host synchronisation; return u_ref in float64 (zeros for None): an
+        integer u_ref is converted, never truncated (its values up to 2⁵³ exactly, beyond rounded)."""
         system, m = self.system, self.system.control_dim
         if not (isinstance(x, torch.Tensor) and x.ndim == 2 and x.shape[1] == system.state_dim):
             system.check_state(x)  # raises the descriptive error
@@ -401,6 +479,11 @@ class SafetyLayer(nn.Module):
         if u_ref is not None and not (isinstance(u_ref, torch.Tensor) and u_ref.shape == (B, m)):
             shape = tuple(u_ref.shape) if isinstance(u_ref, torch.Tensor) else type(u_ref).__name__
             raise ValueError(f"u_ref must have shape {(B, m)}, got {shape}")
+        if u_ref is not None and (u_ref.dtype == torch.bool or u_ref.is_complex()):
+            raise ValueError(
+                f"u_ref must have a real dtype (floating, or integer: converted to float64), "
+                f"got {u_ref.dtype}"
+            )
         checks = [torch.isfinite(x).all()] + ([] if u_ref is None else [torch.isfinite(u_ref).all()])
         finite = torch.stack(checks).tolist()
         if not finite[0]:
@@ -485,119 +568,159 @@ class SafetyLayer(nn.Module):
         pairs = [(K + L + i, K + L + m + i) for i in range(m)]
         return n, support, pairs
 
+    def _box_scale(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The non-dimensionalisation u = c + r ⊙ û of the QP (`docs/theory.md` §5): c the box centre and r
+        its half-width where both bounds are finite, else c = 0 and r = Q_ii^{−½} (the control's cost scale);
+        Q̃ = R Q R / q̂ (max diag Q̃ = 1) and q̂ = max diag RQR. Returns (c, r, Q̃, q̂), float64 (m,), (m,),
+        (m, m), 0-d. Every quantity of the scaled QP is then invariant under a change of the units of u."""
+        lo, hi, Q = self.u_lo, self.u_hi, self.Q
+        both = torch.isfinite(lo) & torch.isfinite(hi)
+        centre = torch.where(both, 0.5 * lo + 0.5 * hi, torch.zeros_like(lo))
+        half = torch.where(both, 0.5 * hi - 0.5 * lo, torch.diagonal(Q).rsqrt())
+        Qs = Q * half[:, None] * half[None, :]
+        q_hat = torch.diagonal(Qs).max()
+        return centre, half, Qs / q_hat, q_hat
+
     def _solve_qp(
         self, rows: _Rows, lyapunov_on: torch.Tensor, target: torch.Tensor, soft: bool, traced: bool = False
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Assemble `min ½zᵀHz + qᵀz s.t. Gz ≤ h` with z = (u, [δ], [s_1 … s_K]) and solve it.
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Assemble `min ½zᵀHz + qᵀz s.t. Gz ≤ h` in box units, z = (û, [δ̂], [s_1 … s_K]), and solve it.
 
         Rows of towers out of their domain (and the Lyapunov row where `lyapunov_on` is False) enter as the
-        harmless row 1 + 0ᵀu ≥ 0. Returns u (B, m), δ (B,) and the solver's feasibility (B,).
+        harmless row 1 + 0ᵀu ≥ 0. Returns u (B, m) and δ (B,) in the user's units, the solver's feasibility
+        (B,), and (B,) bool: where the posed δ̂ weight exceeds `_MAX_SLACK_WEIGHT` on a Lyapunov row in the
+        QP (the cap binds where, in addition, δ > 0), and where the target was moved (`_MAX_TARGET`).
         """
         B, K, m = rows.b.shape
+        centre, half, Q_t, q_hat = self._box_scale()
         has_lyapunov = rows.c is not None
         n_slack = K if soft else 0
         n = m + int(has_lyapunov) + n_slack
-        H, q = self._objective(target, n, n_slack)
+        target_hat, target_scaled = _target_in_box_units(target, centre, half)
+        H, q = self._objective(Q_t, target_hat, n, n_slack)
         a = torch.where(rows.in_domain, rows.a, 1.0)
         b = torch.where(rows.in_domain[:, :, None], rows.b, 0.0)
-        G_b, h_b = self._barrier_rows(a, b, int(has_lyapunov), n_slack)
+        G_b, h_b = self._barrier_rows(a, b, centre, half, int(has_lyapunov), n_slack)
         G_rows, h_rows = [G_b], [h_b]
         delta_scale = None
+        weight_capped = torch.zeros(B, dtype=torch.bool, device=target.device)
         if has_lyapunov:
             c = torch.where(lyapunov_on, rows.c, 1.0)
             e = torch.where(lyapunov_on[:, None], rows.e, 0.0)
-            G_l, h_l, delta_scale = self._lyapunov_row(c, e, n_slack)
+            G_l, h_l, delta_scale = self._lyapunov_row(c, e, centre, half, n_slack)
             G_rows.append(G_l)
             h_rows.append(h_l)
+            # the posed weight of δ̂ = δ / s relative to max diag Q̃: p s² / q̂ (inf where it overflows)
+            weight = self.p * delta_scale**2 / q_hat
+            weight_capped = weight > _MAX_SLACK_WEIGHT
             H = H.expand(B, n, n).clone()
-            H[:, m, m] = torch.minimum(self.p * delta_scale**2, _MAX_WEIGHT_RATIO * self._q_max())
-        G_box, h_box = self._box_rows(B, n, target.device)
+            H[:, m, m] = weight.clamp(max=_MAX_SLACK_WEIGHT)
+        G_box, h_box = self._box_rows(B, n, centre, half)
         G, h = torch.cat([*G_rows, G_box], 1), torch.cat([*h_rows, h_box], 1)
         if traced:
             table = self._tables[(soft, str(target.device))]
             H = H.expand(B, n, n)
-            H_inv = self._objective_inverse(H, n_slack)
+            H_inv = self._objective_inverse(H, n_slack, half, q_hat)
             sol = qp_exact.solve_fixed(qp_common.Problem(H, q, G, h), table, H_inv, nested=soft)
         else:
             sol = qp.solve(H, q, G, h, backend=self.backend)
         z = sol.z
-        delta = z[:, m] * delta_scale if has_lyapunov else z.new_zeros(B)
-        return z[:, :m], delta, sol.feasible
+        u = centre + half * z[:, :m]
+        if has_lyapunov:
+            delta = z[:, m] * delta_scale
+            weight_capped = weight_capped & lyapunov_on
+        else:
+            delta = z.new_zeros(B)
+        return u, delta, sol.feasible, weight_capped, target_scaled
 
-    def _objective_inverse(self, H: torch.Tensor, n_slack: int) -> torch.Tensor:
-        """H⁻¹ (B, n, n) of the block-diagonal objective of `_objective` (Q, then p s² for δ̂, then ρ I for
+    def _objective_inverse(
+        self, H: torch.Tensor, n_slack: int, half: torch.Tensor, q_hat: torch.Tensor
+    ) -> torch.Tensor:
+        """H⁻¹ (B, n, n) of the block-diagonal objective of `_objective` (Q̃, then the δ̂ weight, then ρ I for
         the slacks), from Q⁻¹ (`prepare_traced`) and reciprocals: no factorisation in a compiled period."""
         B, n, _ = H.shape
         m = self.system.control_dim
         inv = torch.zeros(B, n, n, dtype=H.dtype, device=H.device)
-        inv[:, :m, :m] = self._Q_inv.to(H.dtype)
+        Q_t_inv = self._Q_inv.to(H.dtype) * q_hat / (half[:, None] * half[None, :])  # (R Q R / q̂)⁻¹
+        inv[:, :m, :m] = Q_t_inv
         diag = torch.diagonal(H, dim1=-2, dim2=-1)[:, m:]  # δ̂ and slack weights, (B, n − m)
         idx = torch.arange(m, n, device=H.device)
         inv[:, idx, idx] = 1.0 / diag
         return inv
 
-    def _q_max(self) -> torch.Tensor:
-        """The largest entry of Q's diagonal, a 0-d tensor (no host synchronisation)."""
-        return torch.diagonal(self.Q).max()
-
-    def _objective(self, target: torch.Tensor, n: int, n_slack: int) -> tuple[torch.Tensor, torch.Tensor]:
-        """H (n, n) and q (B, n) of ½(u − target)ᵀQ(u − target) [+ ½ p δ², set with the Lyapunov row]
-        [+ ½ ρ Σ s_k², ρ = elastic_weight · max diag Q: breaking a row costs more than any control]."""
-        B, m = target.shape
-        H = torch.zeros(n, n, dtype=target.dtype, device=target.device)
-        H[:m, :m] = self.Q.to(target.dtype)
+    def _objective(
+        self, Q_t: torch.Tensor, target_hat: torch.Tensor, n: int, n_slack: int
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """H (n, n) and q (B, n) of ½(û − t̂)ᵀQ̃(û − t̂) [+ ½ w δ̂², set with the Lyapunov row]
+        [+ ½ ρ Σ s_k², ρ = elastic_weight (max diag Q̃ = 1): breaking a row costs more than any control]."""
+        B, m = target_hat.shape
+        H = torch.zeros(n, n, dtype=target_hat.dtype, device=target_hat.device)
+        H[:m, :m] = Q_t.to(target_hat.dtype)
         if n_slack:
-            H[n - n_slack :, n - n_slack :] = (
-                self.elastic_weight
-                * self._q_max().to(H.dtype)
-                * torch.eye(n_slack, dtype=H.dtype, device=H.device)
+            H[n - n_slack :, n - n_slack :] = self.elastic_weight * torch.eye(
+                n_slack, dtype=H.dtype, device=H.device
             )
-        q = torch.cat([-(target @ self.Q.to(target.dtype)), target.new_zeros(B, n - m)], dim=1)
+        q = torch.cat([-(target_hat @ Q_t.to(target_hat.dtype)), target_hat.new_zeros(B, n - m)], dim=1)
         return H, q
 
     @staticmethod
     def _barrier_rows(
-        a: torch.Tensor, b: torch.Tensor, n_delta: int, n_slack: int
+        a: torch.Tensor, b: torch.Tensor, centre: torch.Tensor, half: torch.Tensor, n_delta: int, n_slack: int
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Rows −b_kᵀu (− s_k) ≤ a_k, each scaled to unit norm (B, K, n), (B, K).
+        """Rows −b̂_kᵀû (− s_k) ≤ â_k in box units, each scaled to unit norm (B, K, n), (B, K):
+        a + bᵀu = â + b̂ᵀû with â = a + bᵀc, b̂ = r ⊙ b (`_box_scale`).
 
         Scaling a hard row does not change the solution, only the conditioning (|b| ≈ 1e−7 next to |a| ≈ 10
         on the pendulum), so for hard rows the scale is detached, which is exact. The elastic slack s_k is in
         units of the normalised row: there the scale shapes the solution and keeps its gradient.
         """
         B, K, _ = b.shape
-        G = torch.cat([-b, b.new_zeros(B, K, n_delta)], dim=2)
-        norm = torch.linalg.vector_norm(torch.cat([G, a[..., None]], dim=-1), dim=-1).clamp_min(1e-300)
+        a1, b1 = _prescaled(a, b)
+        a_hat, b_hat = a1 + b1 @ centre, b1 * half
+        G = torch.cat([-b_hat, b.new_zeros(B, K, n_delta)], dim=2)
+        norm = torch.linalg.vector_norm(torch.cat([b_hat, a_hat[..., None]], dim=-1), dim=-1).clamp_min(
+            1e-300
+        )
         if not n_slack:
             norm = norm.detach()
-        G, h = G / norm[..., None], a / norm
+        G, h = G / norm[..., None], a_hat / norm
         if n_slack:
             G = torch.cat([G, -torch.eye(K, dtype=b.dtype, device=b.device).expand(B, K, K)], dim=2)
         return G, h
 
     @staticmethod
     def _lyapunov_row(
-        c: torch.Tensor, e: torch.Tensor, n_slack: int
+        c: torch.Tensor, e: torch.Tensor, centre: torch.Tensor, half: torch.Tensor, n_slack: int
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """The row −eᵀu − δ ≤ c in the variable δ̂ = δ / s, s = max(‖(e, c)‖, 1) (detached): (B, 1, n),
-        (B, 1) and s (B,).
+        """The row −êᵀû − δ̂ ≤ ĉ in box units (ĉ = c + eᵀc_box, ê = r ⊙ e) in the variable δ̂ = δ / s,
+        s = max(‖(ê, ĉ)‖, 1) (detached): (B, 1, n), (B, 1) and s (B,).
 
-        −(e/s)ᵀu − δ̂ ≤ c/s with cost ½ p s² δ̂² is the same problem, but δ̂ stays O(1) where the tower's values
+        −(ê/s)ᵀû − δ̂ ≤ ĉ/s with cost ½ p s² δ̂² is the same problem, but δ̂ stays O(1) where the tower's values
         are huge (χ_1 → 0⁺ near the edge of its domain gives |c| ~ 1e5), which would otherwise leave δ a
-        coefficient of 1e−6 after row normalisation and no solver a usable tolerance.
+        coefficient of 1e−6 after row normalisation and no solver a usable tolerance. The row is divided by
+        max(|c|, |e|_∞, 1) first (and s multiplied by it), so that no finite value overflows.
         """
-        s = torch.linalg.vector_norm(torch.cat([e, c[:, None]], dim=1), dim=1).detach().clamp_min(1.0)
+        pre = torch.maximum(c.abs(), e.abs().amax(-1)).clamp_min(1.0).detach()
+        c1, e1 = c / pre, e / pre[:, None]
+        c_hat, e_hat = c1 + e1 @ centre, e1 * half
+        s1 = torch.linalg.vector_norm(torch.cat([e_hat, c_hat[:, None]], dim=1), dim=1).detach()
+        s1 = torch.maximum(s1, 1.0 / pre)
         G = torch.cat(
-            [-e / s[:, None], -torch.ones_like(c)[:, None], e.new_zeros(e.shape[0], n_slack)], dim=1
+            [-e_hat / s1[:, None], -torch.ones_like(c)[:, None], e.new_zeros(e.shape[0], n_slack)], dim=1
         )
-        return G[:, None, :], (c / s)[:, None], s
+        return G[:, None, :], (c_hat / s1)[:, None], pre * s1
 
-    def _box_rows(self, B: int, n: int, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
-        """u ≤ u_hi and −u ≤ −u_lo: (B, 2m, n), (B, 2m). An infinite bound enters as the zero row 0 ≤ 1,
-        which the solver prunes; no host synchronisation."""
+    def _box_rows(
+        self, B: int, n: int, centre: torch.Tensor, half: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """û ≤ (u_hi − c)/r and −û ≤ (c − u_lo)/r (= 1 where both bounds are finite): (B, 2m, n), (B, 2m). An
+        infinite bound enters as the zero row 0 ≤ 1, which the solver prunes; no host synchronisation."""
         m = self.system.control_dim
+        device = centre.device
         eye = torch.eye(m, n, dtype=torch.float64, device=device)
-        bounds = torch.cat([self.u_hi, -self.u_lo]).to(device)
+        both = torch.isfinite(self.u_lo) & torch.isfinite(self.u_hi)
+        bounds = torch.cat([(self.u_hi - centre) / half, (centre - self.u_lo) / half])
+        bounds = torch.where(torch.cat([both, both]), 1.0, bounds)
         finite = torch.isfinite(bounds)
         G = torch.where(finite[:, None], torch.cat([eye, -eye]), 0.0)
         return G.expand(B, -1, -1), torch.where(finite, bounds, 1.0).expand(B, -1)
@@ -691,6 +814,49 @@ def _in_domain(levels: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.
     """(B,) bool: all levels > 0 and the row finite (ψ_i = 0 exactly makes γ/ψ_i infinite)."""
     finite = torch.isfinite(a) & torch.isfinite(b).all(dim=-1)
     return (levels > 0).all(dim=1) & torch.isfinite(levels).all(dim=1) & finite
+
+
+def _out_dtype(x: torch.Tensor, u_ref: torch.Tensor | None) -> torch.dtype:
+    """The dtype of the returned control: that of a floating `u_ref`, else that of `x`."""
+    if isinstance(u_ref, torch.Tensor) and u_ref.is_floating_point():
+        return u_ref.dtype
+    return x.dtype if isinstance(x, torch.Tensor) and x.is_floating_point() else torch.float64
+
+
+def _inward(bound: torch.Tensor, dtype: torch.dtype, side: int) -> torch.Tensor:
+    """A bound (float64, (m,)) in `dtype`, rounded toward the inside of the box (`side` +1 for an upper
+    bound, −1 for a lower one), an infinite or out-of-range one as the dtype's largest finite value."""
+    t = bound.to(dtype)
+    toward = torch.full_like(t, -side * math.inf)
+    outside = t.to(torch.float64) > bound if side > 0 else t.to(torch.float64) < bound
+    t = torch.where(outside, torch.nextafter(t, toward), t)
+    big = torch.finfo(dtype).max
+    return t.clamp(-big, big)
+
+
+def _prescaled(a: torch.Tensor, b: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Rows (a, b) (B, K), (B, K, m) divided by max(|a|, |b|_∞) (detached; an exact rescaling of a row), so
+    that moving them to box units cannot overflow for any finite value."""
+    pre = torch.maximum(a.abs(), b.abs().amax(-1)).clamp_min(1e-300).detach()
+    return a / pre, b / pre[..., None]
+
+
+def _target_in_box_units(
+    target: torch.Tensor, centre: torch.Tensor, half: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The target in box units, t̂ = (target − c)/r (B, m), moved toward the box centre along its own
+    direction where ‖t̂‖_∞ exceeds `_MAX_TARGET`, and where that happened (B,) bool.
+
+    Computed without overflow for any finite target (up to the float64 maximum): the target is first divided
+    by κ = max(1, ‖target‖_∞). Differentiable; where the target is moved, the gradient is that of the moved
+    target, which is the posed problem's wherever its minimiser no longer depends on the distance."""
+    kappa = target.detach().abs().amax(1, keepdim=True).clamp_min(1.0)
+    d = target / kappa - centre / kappa  # |d| ≤ 1 + |c|/κ: finite
+    ratio = (d.abs() / half).amax(1, keepdim=True).clamp_min(1e-100)  # ‖t̂‖_∞ / κ (a floor: no 0 · inf)
+    limit = _MAX_TARGET / ratio
+    scaled = kappa > limit
+    # the direct formula where the target is near enough (it may overflow only where it is not selected)
+    return torch.where(scaled, d * (limit / half), (target - centre) / half), scaled[:, 0]
 
 
 def _unit(v: torch.Tensor) -> torch.Tensor:

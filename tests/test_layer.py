@@ -285,7 +285,8 @@ def test_huge_lyapunov_row_near_the_edge_of_its_domain_is_solved():
     res = layer.solve(x)
     assert float(res.c.detach()) < -1e5
     assert bool(res.feasible.all())
-    # within the 1e−6 trade-off of the capped δ weight (layer._MAX_WEIGHT_RATIO)
+    # within the 1e−6 trade-off of the capped δ weight (layer._MAX_SLACK_WEIGHT), which is reported
+    assert bool(res.slack_weight_capped.all())
     torch.testing.assert_close(res.u, torch.tensor([[10.0, 3.0]], dtype=D), atol=1e-5, rtol=0)
     row = res.c + (res.e * res.u).sum(1) + res.delta
     assert abs(float(row.detach())) < 1e-6 * abs(float(res.c.detach()))  # δ closes the Lyapunov row exactly
