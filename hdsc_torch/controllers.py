@@ -7,7 +7,8 @@ Filtered by a `SafetyLayer` (`SafetyFilter`), its control is changed only where 
 |-------------|------------|-------------------------------------------------------------------------|
 | `GoToGoal`  | `Unicycle` | turns toward a goal point and drives at up to `v_max`, slowing near it   |
 
-Controllers register by class name, so a config names them as `{class: GoToGoal, kwargs: {...}}`.
+Controllers register by qualified name; a config names a built-in one by its bare name, `{class: GoToGoal,
+kwargs: {...}}`, and a user's by its import path (`hdsc_torch._config.Registry`).
 """
 
 from __future__ import annotations

@@ -30,17 +30,26 @@ from hdsc_torch._errors import console, run_command
 from hdsc_torch.experiment import Experiment, load_config, set_dotted, summary, write_outputs
 from hdsc_torch.functions import StateFunction, build_function
 from hdsc_torch.layer import SafetyLayer, load_safety_layer
-from hdsc_torch.systems.base import build_system
+from hdsc_torch.systems.base import ControlAffineSDE, build_system
 
 
-def _world_barriers(path: Path, layer: SafetyLayer, config: dict[str, Any]) -> list[StateFunction]:
-    """The config's barrier functions h_j (the world's obstacles), against which a layer file is measured.
-
-    The layer must be for the config's system class (else a ConfigError); where its model's constants or
-    its barriers differ from the config's, a warning says so (the layer still acts on its own model, and
-    violations are counted against the config's barriers)."""
+def _world(config: dict[str, Any]) -> tuple[ControlAffineSDE, list[StateFunction]]:
+    """The config's system and barrier functions h_j (the world's obstacles), against which a layer file is
+    measured; built before the file is loaded, so that the user modules the config names are imported."""
     section = config["model"].get("layer") or {}
     system = build_system(section.get("system") or {})
+    world = [build_function(entry["function"]) for entry in section.get("barriers") or []]
+    for h in world:
+        h.check_state_dim(system.state_dim)
+    return system, world
+
+
+def _check_world(
+    path: Path, layer: SafetyLayer, system: ControlAffineSDE, world: list[StateFunction]
+) -> None:
+    """The layer must be for the config's system class (else a ConfigError); where its model's constants or
+    its barriers differ from the config's, a warning says so (the layer still acts on its own model, and
+    violations are counted against the config's barriers)."""
     mine, theirs = layer.system.config(), system.config()
     if mine["class"] != theirs["class"]:
         raise ConfigError(
@@ -53,10 +62,6 @@ def _world_barriers(path: Path, layer: SafetyLayer, config: dict[str, Any]) -> l
             f"{theirs['kwargs']}; the closed loop runs the layer's model",
             stacklevel=2,
         )
-    entries = section.get("barriers") or []
-    world = [build_function(entry["function"]) for entry in entries]
-    for h in world:
-        h.check_state_dim(system.state_dim)
     ours = [t.function.config() for t in layer.barriers]
     if ours != [h.config() for h in world]:
         warnings.warn(
@@ -64,7 +69,6 @@ def _world_barriers(path: Path, layer: SafetyLayer, config: dict[str, Any]) -> l
             "violations are counted against the config's barriers",
             stacklevel=2,
         )
-    return world
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
@@ -78,6 +82,14 @@ def _main(argv: list[str]) -> dict[str, Any]:
     )
     parser.add_argument("--config", type=Path, required=True, help="YAML config (its model section)")
     parser.add_argument("--layer", type=Path, help="a saved safety layer to evaluate instead of the config's")
+    parser.add_argument(
+        "--import",
+        dest="imports",
+        action="append",
+        default=[],
+        metavar="MODULE",
+        help="import this module before loading --layer (a user class the file names; repeatable)",
+    )
     parser.add_argument("--trajectories", type=int, help="held-out episodes (default data.test_episodes)")
     parser.add_argument(
         "--set", action="append", default=[], metavar="KEY=VALUE", help="override a config entry"
@@ -94,8 +106,9 @@ def _main(argv: list[str]) -> dict[str, Any]:
         experiment = Experiment.from_config(config)
         monitor = [t.function for t in experiment.layer.barriers]
     else:
-        layer = load_safety_layer(args.layer)
-        monitor = _world_barriers(args.layer, layer, config)
+        system, monitor = _world(config)
+        layer = load_safety_layer(args.layer, modules=args.imports)
+        _check_world(args.layer, layer, system, monitor)
         experiment = Experiment.from_config(config, layer)
     n = args.trajectories
     if n is None:

@@ -47,6 +47,7 @@ from hdsc_torch.integrators import Integrator
 from hdsc_torch.layer import SafetyLayer, SafetyResult
 from hdsc_torch.sim import Backprop, Controller, Rollout, simulate
 from hdsc_torch.task import Goal
+from hdsc_torch.towers import RelativeDegreeError
 
 #: the `model:` arguments of `hdsc_torch.training.SafetyLearner` that only training uses
 TRAINING_KEYS = frozenset(
@@ -196,13 +197,13 @@ class Experiment(nn.Module):
         self._warned_eager = False
         try:
             self.layer.check_domain(self.x0[None])
+        except RelativeDegreeError:
+            raise
         except ValueError as err:
-            raise ValueError(
+            raise ConfigError(
                 f"model.x0 must lie in every tower's domain for the configured gains, got {err}"
             ) from None
-        with (
-            torch.no_grad()
-        ):  # the towers' first call checks the relative degree (not in a checkpointed rollout)
+        with torch.no_grad():  # the towers' first call checks, at x0, that no lower level depends on u
             self.solve(self.x0[None])
 
     @classmethod
