@@ -49,8 +49,10 @@ box, and `certified` is True only where a final check finds that the returned u 
 
 from __future__ import annotations
 
+import importlib
 import math
 import os
+import types
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, Literal
@@ -64,7 +66,14 @@ from hdsc_torch._io import write_atomic
 from hdsc_torch.qp import _common as qp_common
 from hdsc_torch.qp import _exact as qp_exact
 from hdsc_torch.systems.base import ControlAffineSDE, build_system
-from hdsc_torch.towers import BarrierTower, HOCBFTower, LyapunovTower, build_tower
+from hdsc_torch.towers import (
+    BarrierTower,
+    DomainError,
+    HOCBFTower,
+    LyapunovTower,
+    RelativeDegreeError,
+    build_tower,
+)
 
 Mode = Literal["elastic", "strict"]
 LyapunovFallback = Literal["recover", "reference"]
@@ -435,7 +444,8 @@ class SafetyLayer(nn.Module):
         return torch.cond(feasible.all(), keep, elastic, (*operands, u, delta, feasible, *lyap))
 
     def check_domain(self, x: torch.Tensor) -> None:
-        """Raise ValueError unless every state of `x` lies in every tower's domain (naming tower and level).
+        """Raise `DomainError` unless every state of `x` lies in every tower's domain (naming the tower, the
+        level and the sample; other ValueErrors of the towers pass through with the tower named).
 
         The paper's guarantee needs x(t₀) ∈ ∩C_i; a rollout's initial states are checked with this.
         """
@@ -443,10 +453,21 @@ class SafetyLayer(nn.Module):
         if self.lyapunov is not None:
             towers.append(("lyapunov", None, self.lyapunov))
         for name, i, tower in towers:
+            label = name if i is None else f"{name}[{i}]"
             try:
                 tower.evaluate(x)
+            except DomainError as err:
+                raise DomainError(
+                    f"{label}: {err}",
+                    kind=err.kind,
+                    level=err.level,
+                    value=err.value,
+                    sample=err.sample,
+                    count=err.count,
+                ) from None
+            except RelativeDegreeError:
+                raise
             except ValueError as err:
-                label = name if i is None else f"{name}[{i}]"
                 raise ValueError(f"{label}: {err}") from None
 
     def barrier_capacity(self, result: SafetyResult) -> torch.Tensor:
@@ -776,17 +797,32 @@ class SafetyLayer(nn.Module):
         write_atomic(path, lambda fh: torch.save(payload, fh))
 
 
-def load_safety_layer(path: str | os.PathLike, map_location: str | torch.device | None = None) -> SafetyLayer:
+def load_safety_layer(
+    path: str | os.PathLike,
+    map_location: str | torch.device | None = None,
+    modules: Sequence[str | types.ModuleType] = (),
+) -> SafetyLayer:
     """Rebuild a `SafetyLayer` saved with `SafetyLayer.save`.
 
-    The file is read with `torch.load(weights_only=True)`: only tensors and plain data, no code runs.
-    User-defined systems and state functions must be imported before loading (they are found by name).
+    Loading a file never runs code from it: it is read with `torch.load(weights_only=True)` (only tensors
+    and plain data), and its classes — systems, state functions, class-K families, recorded by qualified
+    name — are resolved among the classes already defined (`hdsc_torch._config.no_imports`). A user class
+    whose module is not imported is an error that names the module. `modules` are imported first, by the
+    caller's explicit choice (names or module objects). A parameter or buffer that is not finite is refused
+    by name.
     """
     from pathlib import Path
+
+    from hdsc_torch._config import ConfigError, no_imports
 
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"no safety-layer file at {path}")
+    for module in modules:
+        if isinstance(module, str):
+            importlib.import_module(module)
+        elif not isinstance(module, types.ModuleType):
+            raise ValueError(f"modules must hold module names or modules, got {type(module).__name__}")
     try:
         payload = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as err:  # truncated, corrupted, or not a torch file at all
@@ -802,9 +838,23 @@ def load_safety_layer(path: str | os.PathLike, map_location: str | torch.device 
             f"{path} has safety-layer file version {payload.get('version')!r}; this hdsc_torch reads version "
             f"{FILE_VERSION}"
         )
+    state = payload.get("state_dict")
+    if isinstance(state, dict):
+        for key, value in state.items():
+            if (
+                isinstance(value, torch.Tensor)
+                and value.is_floating_point()
+                and not torch.isfinite(value).all()
+            ):
+                if key.endswith(("u_lo", "u_hi")) and not torch.isnan(value).any():
+                    continue  # an unbounded control: ±inf is its documented value
+                raise ValueError(f"{path}: the parameter {key!r} is not finite ({value.tolist()})")
     try:
-        layer = SafetyLayer.from_config(payload["config"])
+        with no_imports():
+            layer = SafetyLayer.from_config(payload["config"])
         layer.load_state_dict(payload["state_dict"], strict=True)
+    except ConfigError as err:
+        raise ValueError(f"{path}: {err}") from None
     except (KeyError, TypeError, RuntimeError) as err:
         raise ValueError(f"{path}: malformed safety-layer file ({type(err).__name__}: {err})") from None
     return layer.to(map_location) if map_location is not None else layer

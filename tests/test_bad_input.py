@@ -48,6 +48,7 @@ def assert_named(status: int, err: str, pattern: str, expected_status: int = 2) 
     lines = [line for line in err.splitlines() if line.startswith("error: ")]
     assert len(lines) == 1, err
     assert __import__("re").search(pattern, err), f"{pattern!r} not in {err!r}"
+    print(f"MESSAGE {lines[0]}")  # shown with `pytest -s`: the table of cases and their messages
 
 
 def assert_nothing_trained(root: Path) -> None:

@@ -46,7 +46,7 @@ def test_hard_rows_hold_wherever_their_towers_are_in_domain(reference):
     assert int((kept & lyapunov_out & active_at_zero).sum()) > 50
     rows = row_values(res).detach()[kept]
     # The exact QP backend accepts a row as held within rtol·(…) + 1000ε‖λ̂‖₁ (hdsc_torch.qp._rowspace): where
-    # the Lyapunov slack's weight is at its cap (layer._MAX_WEIGHT_RATIO) that is ~1e−9 of the normalised row.
+    # the Lyapunov slack's weight is at its cap (layer._MAX_SLACK_WEIGHT) that is ~1e−9 of the normalised row.
     assert float(rows.min()) >= -1e-8
     assert float((rows < -1e-10).double().mean()) < 1e-3
     assert bool(res.certified[kept].all()) and not bool(res.recovery[kept].any())
