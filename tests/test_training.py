@@ -669,3 +669,17 @@ def test_an_explicit_checkpoint_keeps_the_config_and_command_line_settings(tmp_p
     assert "the checkpoint does not fit the configured model" in out.stderr
     assert "layer.barriers.2" in out.stderr
     assert "Traceback" not in out.stderr
+
+
+def test_last_or_none_starts_afresh_and_test_without_a_checkpoint_says_what_it_measures(tmp_path, capsys):
+    """`--ckpt_path last_or_none` with no last.ckpt trains from the config (where `last` is an error,
+    tests/test_bad_input.py); `test` without `--ckpt_path` says that it measures the initial gains."""
+    from hdsc_torch.cli import main
+
+    root = tmp_path / "run"
+    common = ["--config", str(SMOKE), "--trainer.default_root_dir", str(root), "--data.test_episodes", "4"]
+    main(["fit", *common, "--trainer.max_steps", "1", "--ckpt_path", "last_or_none"])
+    assert torch.load(root / "checkpoints" / "last.ckpt", weights_only=False)["global_step"] == 1
+    capsys.readouterr()
+    main(["test", *common])
+    assert "no --ckpt_path given, so this measures the config's initial gains" in capsys.readouterr().err
