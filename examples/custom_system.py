@@ -40,6 +40,15 @@ from hdsc_torch.training import EpisodeData, SafetyLearner
 
 D = torch.float64
 
+if __name__ == "__main__":
+    # Run as a script, this file is the module `__main__`, and a layer file saved from it would record
+    # `__main__.ForcedMass`, which no other program can load. Import it under its own name instead, so that
+    # the classes are `custom_system.ForcedMass` …, and the saved layer loads anywhere with
+    # `load_safety_layer(path, modules=["custom_system"])` (examples/ on the path).
+    import custom_system
+
+    raise SystemExit(custom_system.main())
+
 
 class ForcedMass(ControlAffineSDE):
     """x = [p, v] (m, m/s), u = [F] (N):  dp = v dt,  dv = (F − c v)/M dt + σ dW."""
@@ -159,7 +168,3 @@ def main(argv: list[str] | None = None) -> None:
         gap = float((loaded(x) - learner.layer(x)).abs().max())
     print(f"layer written to {path}; reloaded layer: max |ΔF| = {gap:g} N on {x.shape[0]} states")
     print(f"total {time.perf_counter() - start:.1f} s")
-
-
-if __name__ == "__main__":
-    main()

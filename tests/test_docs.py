@@ -149,6 +149,14 @@ def test_getting_started_yaml_trains_with_train_py(sandbox):
     assert "learned safety layer written to" in out.stdout
     assert re.search(r"\| after \| 0/4 ", out.stdout), out.stdout[-2000:]
     path = sandbox / "runs" / "forced_mass" / "checkpoints" / "safety_layer.pt"
+    # the tutorial's second command: the held-out test of the last checkpoint
+    test = [sys.executable, str(ROOT / "train.py"), "test", "--config", "forced_mass.yaml"]
+    test += ["--ckpt_path", "last", "--trainer.logger", "false"]
+    test += ["--data.test_episodes", "4", "--data.eval_batch_size", "4"]
+    out = subprocess.run(test, cwd=sandbox, env=env, capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+    assert re.search(r"4 trajectories × 100 periods", out.stdout), out.stdout[-2000:]
+    assert re.search(r"violations +0/4 ", out.stdout), out.stdout[-2000:]
     from hdsc_torch import load_safety_layer
 
     layer = load_safety_layer(path, modules=["forced_mass"])
@@ -183,7 +191,17 @@ def test_example_custom_system(tmp_path):
     assert violations == [0, 0], out
     assert after < before, out  # two steps on the task loss brought the masses closer to the goal
     assert "reloaded layer: max |ΔF| = 0" in out, out
-    assert (tmp_path / "forced_mass_layer.pt").is_file()
+    # the file records custom_system.ForcedMass (not __main__.ForcedMass): another program loads it
+    path = tmp_path / "forced_mass_layer.pt"
+    load = (
+        "import sys; sys.path.insert(0, 'examples'); from hdsc_torch import load_safety_layer; "
+        f"layer = load_safety_layer({str(path)!r}, modules=['custom_system']); "
+        "print(layer.config()['system'])"
+    )
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    loaded = subprocess.run([sys.executable, "-c", load], cwd=ROOT, env=env, capture_output=True, text=True)
+    assert loaded.returncode == 0, loaded.stderr[-3000:]
+    assert "'class': 'custom_system.ForcedMass'" in loaded.stdout, loaded.stdout
 
 
 def test_example_policy_with_layer():
