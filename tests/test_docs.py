@@ -5,8 +5,10 @@ in a temporary working directory; a block (```python or ```yaml) whose first lin
 written to the file NAME there instead of being run, as a reader would save it. The classes the docs
 define register in the package's class registries; each test restores the registries and `sys.modules`
 afterwards, so that no other test sees them. `train.py fit` on the tutorial's YAML config runs in a
-subprocess with tiny overrides, and each example runs as a script with tiny sizes; the assertions read the
-figures they print.
+subprocess with tiny overrides (and `train.py test` on its last checkpoint), and each example runs as a
+script with tiny sizes; the assertions read the figures they print. The figures the tutorial quotes (forces,
+feasible counts, final distances, d) are asserted too, so that a change of the numerics shows up here as a
+stale tutorial.
 """
 
 from __future__ import annotations
@@ -103,6 +105,14 @@ def test_getting_started_runs(sandbox):
     assert ns["before"]["trajectories"] == ns["after"]["trajectories"] == 16
     assert ns["after"]["violations"]["count"] == 0
     assert ns["learner"].gains()["lyapunov.d"] != 0.0
+    # the figures the text quotes (a change of the numerics must update the tutorial)
+    torch.testing.assert_close(
+        res.u[:, 0], torch.tensor([1.2002, -0.849, -5.0], dtype=res.u.dtype), atol=1e-4, rtol=0
+    )
+    assert report.feasible_count == 1998 and ns["scan"].holding == (3.0,)
+    assert round(ns["before"]["final_distance"]["mean"], 3) == 0.230
+    assert round(ns["after"]["final_distance"]["mean"], 3) == 0.188
+    assert abs(ns["learner"].gains()["lyapunov.d"] + 0.1000) < 1e-4
     # §6: the reloaded layer is the trained one (same configuration, same tensors)
     assert ns["loaded"].config() == ns["learner"].layer.config()
     # §7: the policy's output went through the layer and its gradient reached the network
