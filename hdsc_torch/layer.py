@@ -52,7 +52,9 @@ from __future__ import annotations
 import importlib
 import math
 import os
+import re
 import types
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, Literal
@@ -787,11 +789,22 @@ class SafetyLayer(nn.Module):
         return cls(system, barriers, lyapunov, **{k: config[k] for k in _OPTIONS if k in config})
 
     def save(self, path: str | os.PathLike) -> None:
-        """Write the configuration and the tensors to one file, atomically (never a half-written file)."""
+        """Write the configuration and the tensors to one file, atomically (never a half-written file).
+
+        A class defined in a script run as `python script.py` is recorded as `__main__.Name`, which another
+        program cannot resolve: a warning says so (define such classes in a module and import it)."""
+        config = self.config()
+        in_main = sorted(set(re.findall(r"'(__main__\.[^']+)'", repr(config))))
+        if in_main:
+            warnings.warn(
+                f"SafetyLayer.save({path}): {', '.join(in_main)} is defined in the script being run "
+                "(__main__); another program cannot load this file. Define it in a module and import it.",
+                stacklevel=2,
+            )
         payload = {
             "format": FILE_FORMAT,
             "version": FILE_VERSION,
-            "config": self.config(),
+            "config": config,
             "state_dict": {k: v.detach().cpu() for k, v in self.state_dict().items()},
         }
         write_atomic(path, lambda fh: torch.save(payload, fh))
@@ -820,7 +833,10 @@ def load_safety_layer(
         raise FileNotFoundError(f"no safety-layer file at {path}")
     for module in modules:
         if isinstance(module, str):
-            importlib.import_module(module)
+            try:
+                importlib.import_module(module)
+            except ModuleNotFoundError as err:
+                raise ValueError(f"load_safety_layer(modules=...): no module {module!r} ({err})") from None
         elif not isinstance(module, types.ModuleType):
             raise ValueError(f"modules must hold module names or modules, got {type(module).__name__}")
     try:

@@ -49,8 +49,17 @@ from hdsc_torch.systems.base import ControlAffineSDE
 
 Controller = Callable[[torch.Tensor], "torch.Tensor | SafetyResult"]
 
-#: the per-period flags recorded from a controller that returns a `SafetyResult`
-FLAGS = ("certified", "recovery", "feasible", "lyapunov_in_domain")
+#: the per-period flags recorded from a controller that returns a `SafetyResult` (the last three say where a
+#: safeguard of the QP bound or the final check failed: `hdsc_torch.layer`, `docs/theory.md` §5)
+FLAGS = (
+    "certified",
+    "recovery",
+    "feasible",
+    "lyapunov_in_domain",
+    "check_failed",
+    "slack_weight_capped",
+    "target_scaled",
+)
 
 __all__ = ["FLAGS", "Backprop", "Controller", "Rollout", "simulate"]
 

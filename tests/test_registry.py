@@ -20,7 +20,7 @@ import torch
 from hdsc_torch import BarrierTower, SafetyLayer, load_safety_layer
 from hdsc_torch._config import ConfigError, add_search_path, no_imports
 from hdsc_torch.experiment import Experiment, load_config
-from hdsc_torch.functions import Ball, build_function
+from hdsc_torch.functions import Ball, StateFunction, build_function
 from hdsc_torch.systems import ChainOfIntegrators, Unicycle, build_system
 
 STATES = torch.tensor([[0.0], [42.0], [100.0], [-7.5]], dtype=torch.float64)
@@ -283,3 +283,23 @@ def test_a_missing_module_and_a_missing_class_are_config_errors(tmp_path, monkey
         build_system({"class": f"{name}.Cart"})
     with no_imports(), pytest.raises(ConfigError, match=f"module '{name}' is imported but defines no"):
         build_system({"class": f"{name}.Cart"})
+
+
+def test_saving_a_class_defined_in_the_running_script_warns(tmp_path):
+    """A class whose module is `__main__` (a script run as `python x.py`) is recorded as `__main__.Name`,
+    which no other program can resolve: `SafetyLayer.save` warns, naming it."""
+
+    class Wall(StateFunction):
+        def __init__(self, at: float = 1.0):
+            super().__init__()
+            self.at = at
+
+        def forward(self, x):
+            return self.at - x[:, 0]
+
+    Wall.__module__ = "__main__"
+    system = ChainOfIntegrators(order=2)
+    layer = SafetyLayer(system, [BarrierTower(system, Wall(), 2)])
+    with pytest.warns(UserWarning, match=r"__main__\.test_saving_a_class.*Wall is defined in the script"):
+        layer.save(tmp_path / "layer.pt")
+    assert (tmp_path / "layer.pt").is_file()
