@@ -204,8 +204,13 @@ _COLUMNS = [
     ("time to goal (s)", lambda m: _num(m["time_to_goal"]["mean"], ".2f")),
     ("final distance", lambda m: f"{m['final_distance']['mean']:.3f} ± {m['final_distance']['std']:.3f}"),
     ("min h (worst)", lambda m: ", ".join(f"{v:.3g}" for v in m.get("min_h", {}).get("worst", [])) or "—"),
-    ("infeasible steps", lambda m: _step(m, "infeasible")),
-    ("recovery steps", lambda m: _step(m, "recovery")),
+    # periods spent in the event / its entries (new excursions), of the running periods
+    ("infeasible periods / entries", lambda m: f"{m['events']['infeasible']['periods']['count']} / "
+     f"{m['events']['infeasible']['entries']['count']} of {m['step_rates']['periods_running']}"
+     if "events" in m else _step(m, "infeasible")),
+    ("recovery periods / entries", lambda m: f"{m['events']['recovery']['periods']['count']} / "
+     f"{m['events']['recovery']['entries']['count']} of {m['step_rates']['periods_running']}"
+     if "events" in m else _step(m, "recovery")),
     ("off-Lyapunov-domain steps", lambda m: _step(m, "off_lyapunov_domain")),
     ("effort ∫‖u‖²dt", lambda m: f"{m['control_effort']['mean']:.3g}"),
     ("wall (s)", lambda m: f"{m['wall_seconds']:.1f}"),

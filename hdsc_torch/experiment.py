@@ -410,7 +410,13 @@ def write_outputs(
 
 
 def summary(metrics: dict[str, Any]) -> str:
-    """A few lines a person reads: safety and task figures side by side."""
+    """A few lines a person reads: safety and task figures side by side.
+
+    With `events` (`closed_loop_metrics`), one line per event kind: the periods spent in it and its
+    entries (new excursions), each as count k, k / E per running period and k / N per episode with
+    Garwood's exact 95 % interval, then the trajectories with one at least, the mean excursion length
+    and, for the barrier levels, the periods / entries of each tower.
+    """
     n = metrics["trajectories"]
 
     def pct(r: dict[str, Any]) -> str:
@@ -437,6 +443,29 @@ def summary(metrics: dict[str, Any]) -> str:
         lines.append(
             f"  steps          recovery {r['recovery']:.2f} %, infeasible {r['infeasible']:.2f} %, "
             f"off Lyapunov domain {r['off_lyapunov_domain']:.2f} %, certified {r['certified']:.2f} %"
+        )
+    labels = {
+        "infeasible": "infeasible",
+        "recovery": "recovery",
+        "off_lyapunov_domain": "off Lyapunov",
+        "level_below_zero": "level ψ ≤ 0",
+    }
+
+    def fig(c: dict[str, Any]) -> str:
+        # a count k of periods or entries: k / E per running period and k / N per episode, Garwood 95 %
+        p, e = c["per_period"], c["per_episode"]
+        return (
+            f"{c['count']} ({p['rate']:.2e}/period, 95 % CI {p['ci95'][0]:.2e}–{p['ci95'][1]:.2e}; "
+            f"{e['rate']:.3g}/episode, {e['ci95'][0]:.3g}–{e['ci95'][1]:.3g})"
+        )
+
+    for kind, ev in metrics.get("events", {}).items():
+        length = "" if ev["mean_duration"] is None else f", {ev['mean_duration']:.2f} periods each"
+        if "by_barrier" in ev:  # periods / entries of each tower
+            length += "; by tower " + ", ".join(f"{b['periods']}/{b['entries']}" for b in ev["by_barrier"])
+        lines.append(
+            f"  {labels.get(kind, kind):<14} periods {fig(ev['periods'])}, entries {fig(ev['entries'])}; "
+            f"in {ev['trajectories']['count']}/{n} trajectories{length}"
         )
     if "min_h" in metrics:
         lines.append(

@@ -301,12 +301,17 @@ class SafetyLearner(pl.LightningModule):
         }
 
     def rates(self, traj: Rollout) -> dict[str, float]:
-        """Violation and goal-reached rates over the batch, and per-period step rates."""
+        """Violation and goal-reached rates over the batch, per-period step rates, and per-period entry
+        rates: `…_entry_rate` = Σ_{k,b} e_kb ∧ ¬e_{k−1,b} / Σ_{k,b} alive_kb, the new excursions into an
+        event e (`hdsc_torch.evaluation.entries`) per running period."""
+        from hdsc_torch.evaluation import entries, event_masks
+
         running = traj.alive.sum().clamp_min(1)
         violated = (traj.h <= 0).any(dim=2).any(dim=0)
         reached_t = self.experiment.goal.reached(traj.x)  # (S + 1, B)
         reached = reached_t.any(dim=0)
         f = traj.flags
+        events = event_masks(traj)
         return {
             "violation_rate": float(violated.double().mean()),
             "goal_reached_rate": float(reached.double().mean()),
@@ -314,6 +319,9 @@ class SafetyLearner(pl.LightningModule):
             "infeasible_rate": float((~f["feasible"] & traj.alive).sum() / running),
             "recovery_rate": float(f["recovery"].sum() / running),
             "off_lyapunov_rate": float((~f["lyapunov_in_domain"] & traj.alive).sum() / running),
+            "infeasible_entry_rate": float(entries(events["infeasible"]).sum() / running),
+            "recovery_entry_rate": float(entries(events["recovery"]).sum() / running),
+            "off_lyapunov_entry_rate": float(entries(events["off_lyapunov_domain"]).sum() / running),
         }
 
     # -- Lightning ------------------------------------------------------------------------------------
@@ -462,6 +470,8 @@ class SafetyLearner(pl.LightningModule):
         for key, value in metrics.get("step_rates", {}).items():
             if key != "periods_running":
                 scalars[f"test/{key}_rate"] = value
+        for key, ev in metrics.get("events", {}).items():  # new excursions per running period
+            scalars[f"test/{key}_entry_rate"] = ev["entries"]["per_period"]["rate"]
         self.log_dict(scalars)
 
     # -- logging helpers ------------------------------------------------------------------------------
@@ -722,6 +732,21 @@ class LayerExport(pl.Callback):
 
 
 def _before_after(before: dict[str, Any] | None, after: dict[str, Any]) -> str:
+    """The held-out figures before and after the fit, a Markdown table; infeasible and recovery as
+    "periods / entries of E" (periods spent in the event, new excursions into it, running periods E;
+    `hdsc_torch.evaluation.event_statistics`), with the per-period rates of both."""
+
+    def events(m: dict[str, Any], key: str) -> str:
+        ev = m.get("events", {}).get(key)
+        if ev is None:
+            return _steps(m.get("step_rates", {}), key)
+        p, e = ev["periods"], ev["entries"]
+        n = m["step_rates"]["periods_running"]
+        return (
+            f"{p['count']} / {e['count']} of {n} "
+            f"({p['per_period']['rate']:.1e} / {e['per_period']['rate']:.1e})"
+        )
+
     def row(name: str, m: dict[str, Any] | None) -> str:
         if m is None:
             return f"| {name} | — | — | — | — | — | — | — | — |"
@@ -733,12 +758,13 @@ def _before_after(before: dict[str, Any] | None, after: dict[str, Any]) -> str:
             f"{g['count']}/{m['trajectories']} ({100 * g['ci95'][0]:.1f}–{100 * g['ci95'][1]:.1f} %) | "
             f"{a['count']}/{m['trajectories']} ({100 * a['ci95'][0]:.1f}–{100 * a['ci95'][1]:.1f} %) | "
             f"{'—' if t is None else f'{t:.2f} s'} | {m['final_distance']['mean']:.3f} | "
-            f"{_steps(r, 'infeasible')} | {_steps(r, 'recovery')} | {_steps(r, 'off_lyapunov_domain')} |"
+            f"{events(m, 'infeasible')} | {events(m, 'recovery')} | {_steps(r, 'off_lyapunov_domain')} |"
         )
 
     head = (
         "| held-out | collisions (95 % upper) | goal reached (95 % CI) | at the goal at T (95 % CI) "
-        "| time to goal | final distance | infeasible steps | recovery steps | off-Lyapunov-domain steps |"
+        "| time to goal | final distance | infeasible periods / entries | recovery periods / entries "
+        "| off-Lyapunov-domain steps |"
     )
     rows = [row("before", before), row("after", after)]
     return "\n".join([head, "|---|---|---|---|---|---|---|---|---|", *rows])
