@@ -285,6 +285,13 @@ def closed_loop_metrics(rollout: Rollout, goal: Goal | None = None) -> dict[str,
             "certified": int(f["certified"].sum()) / running,
             "off_lyapunov_domain": int((~f["lyapunov_in_domain"] & rollout.alive).sum()) / running,
         }
+        # where a safeguard of the QP changed the posed problem, or the returned u failed the final check
+        # (`hdsc_torch.layer`, docs/theory.md §5): counts of running periods
+        metrics["safeguards"] = {
+            name: int(f[name].sum())
+            for name in ("slack_weight_capped", "target_scaled", "check_failed")
+            if name in f
+        }
         metrics["events"] = {name: event_statistics(e, running) for name, e in event_masks(rollout).items()}
         if "level_below_zero" in metrics["events"]:
             below = rollout.alive[..., None] & ~(rollout.margin.detach() > 0)  # (S, N, K)

@@ -444,6 +444,13 @@ def summary(metrics: dict[str, Any]) -> str:
             f"  steps          recovery {r['recovery']:.2f} %, infeasible {r['infeasible']:.2f} %, "
             f"off Lyapunov domain {r['off_lyapunov_domain']:.2f} %, certified {r['certified']:.2f} %"
         )
+    if metrics.get("safeguards"):
+        g, running = metrics["safeguards"], metrics["step_rates"]["periods_running"]
+        lines.append(
+            f"  QP safeguards  δ weight capped in {g.get('slack_weight_capped', 0)}, target moved toward "
+            f"the box in {g.get('target_scaled', 0)}, final check failed in {g.get('check_failed', 0)} "
+            f"of {running} periods"
+        )
     labels = {
         "infeasible": "infeasible",
         "recovery": "recovery",

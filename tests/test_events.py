@@ -238,3 +238,24 @@ def test_a_closed_loop_counts_events_as_a_plain_loop_does():
     assert "entries" in summary(metrics)
     inf, n = metrics["events"]["infeasible"], metrics["step_rates"]["periods_running"]
     assert f"| {inf['periods']['count']} / {inf['entries']['count']} of {n} (" in _before_after(None, metrics)
+
+
+def test_the_qp_safeguards_are_counted_and_printed():
+    """The periods where a safeguard of the QP bound (`slack_weight_capped`, `target_scaled`) or the final
+    check failed are counted in `metrics["safeguards"]` and printed by `summary`; a huge u_ref moves the
+    target in every running period."""
+    import yaml
+
+    from hdsc_torch.layer import SafetyLayer
+    from hdsc_torch.sim import simulate
+
+    config = yaml.safe_load((Path(__file__).parent.parent / "configs" / "smoke.yaml").read_text())
+    layer = SafetyLayer.from_config(config["model"]["layer"])
+    x0 = torch.tensor([[0.0, 0.0, 0.0, 1.0]] * 3, dtype=torch.float64)
+    huge = torch.tensor([1e12, -1e12], dtype=torch.float64)
+    roll = simulate(layer.system, lambda x: layer.solve(x, huge.expand(x.shape[0], 2)), x0, 0.05, 0.01, [])
+    metrics = closed_loop_metrics(roll)
+    running = metrics["step_rates"]["periods_running"]
+    assert metrics["safeguards"]["target_scaled"] == running == 15
+    assert metrics["safeguards"]["check_failed"] == 0
+    assert f"target moved toward the box in {running}" in summary(metrics)
