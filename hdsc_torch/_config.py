@@ -17,10 +17,12 @@ from __future__ import annotations
 
 import contextlib
 import contextvars
+import copy
 import importlib
 import inspect
 import math
 import os
+import re
 import sys
 from collections.abc import Iterator
 from pathlib import Path
@@ -362,3 +364,45 @@ def check_count(key: str, value: Any, minimum: int = 1) -> int:
     if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
         raise ConfigError(f"{key} must be an int >= {minimum}, got {value!r}")
     return value
+
+
+#: the sections of a config file (LightningCLI's)
+CONFIG_SECTIONS = frozenset(
+    {"seed_everything", "trainer", "model", "data", "optimizer", "lr_scheduler", "ckpt_path"}
+)
+
+
+def load_config(path: str | os.PathLike) -> dict[str, Any]:
+    """Read a YAML config (the LightningCLI sections `seed_everything`, `trainer`, `model`, `data`)."""
+    config = read_yaml(path)
+    add_search_path(Path(path).parent)  # a user class it names may live next to it
+    add_search_path(Path.cwd())
+    if not isinstance(config, dict):
+        shown = "empty" if config is None else f"a {type(config).__name__}"
+        raise ConfigError(
+            f"{path} must hold a mapping of the sections {sorted(CONFIG_SECTIONS)}; it is {shown}"
+        )
+    check_keys(f"{path}", config, CONFIG_SECTIONS, required=("model",))
+    return config
+
+
+def set_dotted(config: dict[str, Any], key: str, value: Any) -> None:
+    """Set the entry at the dotted path `key` of a nested config (`*` = every element of a list)."""
+
+    def walk(node: Any, parts: list[str]) -> None:
+        head, rest = parts[0], parts[1:]
+        if head == "*":
+            if not rest:
+                raise ValueError(f"{key}: '*' must not be the last part")
+            for child in node:
+                walk(child, rest)
+            return
+        index: Any = int(head) if isinstance(node, list) and re.fullmatch(r"\d+", head) else head
+        if not rest:
+            node[index] = copy.deepcopy(value)
+            return
+        if isinstance(node, dict) and index not in node:
+            raise ValueError(f"{key}: no entry {head!r} in the config")
+        walk(node[index], rest)
+
+    walk(config, key.split("."))

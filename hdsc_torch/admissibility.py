@@ -657,7 +657,7 @@ def _levels(tower: Tower, x: torch.Tensor) -> torch.Tensor:
     degree checks (a state outside the domain is what is being judged). Autograd stays on: the reference
     engine differentiates to evaluate."""
     with torch.enable_grad():
-        return tower._engine.evaluate(x, with_lie=False).levels.detach()
+        return tower.levels(x, validate=False).detach()
 
 
 def _gains(tower: Tower) -> list[float]:

@@ -257,8 +257,8 @@ def write_results(
     """metrics.csv / .md / .json, bands.png, samples.png and TensorBoard events under `output`."""
     from torch.utils.tensorboard import SummaryWriter
 
-    from hdsc_torch.experiment import _scalars
     from hdsc_torch.figures import band_figure, samples_figure
+    from hdsc_torch.reporting import scalars
 
     out = Path(output)
     out.mkdir(parents=True, exist_ok=True)
@@ -277,7 +277,7 @@ def write_results(
         write_atomic(out / f"{name}.png", lambda fh, fig=fig: fig.savefig(fh, format="png", dpi=110))
     with SummaryWriter(log_dir=str(out / "tensorboard")) as writer:
         for name, m in metrics.items():
-            for key, value in _scalars(m):
+            for key, value in scalars(m):
                 writer.add_scalar(f"{name}/{key}", value, 0)
         for name, fig in figures.items():
             writer.add_figure(f"compare/{name}", fig, 0)

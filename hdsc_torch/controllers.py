@@ -1,4 +1,4 @@
-"""Nominal controllers, and a safety layer filtering one (the layer's `u_ref`).
+"""Where u_ref comes from: nominal controllers, a safety layer filtering one, and the policy network.
 
 A nominal controller is what a user would otherwise run: it drives the task and knows nothing of safety.
 Filtered by a `SafetyLayer` (`SafetyFilter`), its control is changed only where a barrier row requires it.
@@ -6,6 +6,8 @@ Filtered by a `SafetyLayer` (`SafetyFilter`), its control is changed only where 
 | controller  | system     | what it does                                                            |
 |-------------|------------|-------------------------------------------------------------------------|
 | `GoToGoal`  | `Unicycle` | turns toward a goal point and drives at up to `v_max`, slowing near it   |
+
+`Policy` is the network π_θ(x) of mode (b), whose output lies in the box (`hdsc_torch.training`).
 
 Controllers register by qualified name; a config names a built-in one by its bare name, `{class: GoToGoal,
 kwargs: {...}}`, and a user's by its import path (`hdsc_torch._config.Registry`).
@@ -97,3 +99,26 @@ class SafetyFilter(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.solve(x).u
+
+
+class Policy(nn.Module):
+    """π_θ(x) = c + r ⊙ tanh(MLP(x)), with c, r the centre and half-width of the control box (an unbounded
+    component gets c = 0, r = 1): a reference control that always lies in the box."""
+
+    def __init__(
+        self, state_dim: int, u_lo: torch.Tensor, u_hi: torch.Tensor, hidden: Sequence[int] = (64, 64)
+    ):
+        super().__init__()
+        sizes = [state_dim, *[int(h) for h in hidden], u_lo.shape[0]]
+        layers: list[nn.Module] = []
+        for i in range(len(sizes) - 1):
+            layers.append(nn.Linear(sizes[i], sizes[i + 1], dtype=torch.float64))
+            if i < len(sizes) - 2:
+                layers.append(nn.Tanh())
+        self.net = nn.Sequential(*layers)
+        finite = torch.isfinite(u_lo) & torch.isfinite(u_hi)
+        self.register_buffer("centre", torch.where(finite, (u_lo + u_hi) / 2, 0.0))
+        self.register_buffer("radius", torch.where(finite, (u_hi - u_lo) / 2, 1.0))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.centre + self.radius * torch.tanh(self.net(x.to(torch.float64)))

@@ -10,22 +10,17 @@ rollout. The same id gives the same episode on any rank and in any process; eval
 (`TEST_EPISODES` + i) from x0 exactly.
 
 `Experiment.evaluate` rolls held-out episodes out (`hdsc_torch.sim.simulate`: no gradients, per-step flags,
-the Brownian-bridge estimate) and `closed_loop_metrics` measures safety and task together; `summary` prints
-them, `write_outputs` writes metrics.json (atomically), the layer file, figures and TensorBoard events.
+the Brownian-bridge estimate) and `closed_loop_metrics` measures safety and task together;
+`hdsc_torch.reporting.summary` prints them and `write_outputs` writes metrics.json (atomically), the layer
+file, figures and TensorBoard events.
 """
 
 from __future__ import annotations
 
-import copy
 import inspect
-import json
-import math
-import os
-import re
 import time
 import warnings
 from collections.abc import Callable, Sequence
-from pathlib import Path
 from typing import Any
 
 import torch
@@ -33,21 +28,38 @@ from torch import nn
 
 from hdsc_torch._config import (
     ConfigError,
-    add_search_path,
     check_count,
     check_floats,
     check_keys,
     check_positive,
-    read_yaml,
+    load_config,
+    set_dotted,
 )
-from hdsc_torch._io import write_atomic, write_text_atomic
-from hdsc_torch.controllers import build_controller
+from hdsc_torch.controllers import Policy, build_controller
 from hdsc_torch.evaluation import closed_loop_metrics
 from hdsc_torch.integrators import Integrator
 from hdsc_torch.layer import SafetyLayer, SafetyResult
+from hdsc_torch.reporting import summary, write_outputs
 from hdsc_torch.sim import Backprop, Controller, Rollout, simulate
 from hdsc_torch.task import Goal
 from hdsc_torch.towers import RelativeDegreeError
+
+# `load_config`, `set_dotted` (config files, `hdsc_torch._config`), `summary`, `write_outputs` (reporting,
+# `hdsc_torch.reporting`) and `Policy` (`hdsc_torch.controllers`) live beside what they belong with; they are
+# importable from here too, where the evaluation of an experiment uses them.
+__all__ = [
+    "TEST_EPISODES",
+    "TRAINING_KEYS",
+    "VAL_EPISODES",
+    "Experiment",
+    "Policy",
+    "load_config",
+    "merge_rollouts",
+    "periods",
+    "set_dotted",
+    "summary",
+    "write_outputs",
+]
 
 #: the `model:` arguments of `hdsc_torch.training.SafetyLearner` that only training uses
 TRAINING_KEYS = frozenset(
@@ -69,64 +81,6 @@ TRAINING_KEYS = frozenset(
 #: held-out episode ids start here (validation) and at twice this (test)
 VAL_EPISODES = 1 << 40
 TEST_EPISODES = 2 << 40
-_SECTIONS = {"seed_everything", "trainer", "model", "data", "optimizer", "lr_scheduler", "ckpt_path"}
-
-
-def load_config(path: str | os.PathLike) -> dict[str, Any]:
-    """Read a YAML config (the LightningCLI sections `seed_everything`, `trainer`, `model`, `data`)."""
-    config = read_yaml(path)
-    add_search_path(Path(path).parent)  # a user class it names may live next to it
-    add_search_path(Path.cwd())
-    if not isinstance(config, dict):
-        shown = "empty" if config is None else f"a {type(config).__name__}"
-        raise ConfigError(f"{path} must hold a mapping of the sections {sorted(_SECTIONS)}; it is {shown}")
-    check_keys(f"{path}", config, _SECTIONS, required=("model",))
-    return config
-
-
-def set_dotted(config: dict[str, Any], key: str, value: Any) -> None:
-    """Set the entry at the dotted path `key` of a nested config (`*` = every element of a list)."""
-
-    def walk(node: Any, parts: list[str]) -> None:
-        head, rest = parts[0], parts[1:]
-        if head == "*":
-            if not rest:
-                raise ValueError(f"{key}: '*' must not be the last part")
-            for child in node:
-                walk(child, rest)
-            return
-        index: Any = int(head) if isinstance(node, list) and re.fullmatch(r"\d+", head) else head
-        if not rest:
-            node[index] = copy.deepcopy(value)
-            return
-        if isinstance(node, dict) and index not in node:
-            raise ValueError(f"{key}: no entry {head!r} in the config")
-        walk(node[index], rest)
-
-    walk(config, key.split("."))
-
-
-class Policy(nn.Module):
-    """π_θ(x) = c + r ⊙ tanh(MLP(x)), with c, r the centre and half-width of the control box (an unbounded
-    component gets c = 0, r = 1): a reference control that always lies in the box."""
-
-    def __init__(
-        self, state_dim: int, u_lo: torch.Tensor, u_hi: torch.Tensor, hidden: Sequence[int] = (64, 64)
-    ):
-        super().__init__()
-        sizes = [state_dim, *[int(h) for h in hidden], u_lo.shape[0]]
-        layers: list[nn.Module] = []
-        for i in range(len(sizes) - 1):
-            layers.append(nn.Linear(sizes[i], sizes[i + 1], dtype=torch.float64))
-            if i < len(sizes) - 2:
-                layers.append(nn.Tanh())
-        self.net = nn.Sequential(*layers)
-        finite = torch.isfinite(u_lo) & torch.isfinite(u_hi)
-        self.register_buffer("centre", torch.where(finite, (u_lo + u_hi) / 2, 0.0))
-        self.register_buffer("radius", torch.where(finite, (u_hi - u_lo) / 2, 1.0))
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.centre + self.radius * torch.tanh(self.net(x.to(torch.float64)))
 
 
 class Experiment(nn.Module):
@@ -387,106 +341,3 @@ def merge_rollouts(rollouts: list[Rollout]) -> Rollout:
         margin=cat("margin", 1),
         bridge_probability=cat("bridge_probability", 0),
     )
-
-
-def write_outputs(
-    output_dir: str | os.PathLike, experiment: Experiment, roll: Rollout, metrics: dict[str, Any]
-) -> None:
-    """Write `metrics.json` and `safety_layer.pt` atomically, `trajectories.png`, and TensorBoard events."""
-    from torch.utils.tensorboard import SummaryWriter
-
-    from hdsc_torch.figures import trajectory_figure
-
-    out = Path(output_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    experiment.layer.save(out / "safety_layer.pt")
-    write_text_atomic(out / "metrics.json", json.dumps(metrics, indent=2) + "\n")
-    fig = trajectory_figure(roll.x, roll.dt, experiment.goal, experiment.layer)
-    write_atomic(out / "trajectories.png", lambda fh: fig.savefig(fh, format="png", dpi=100))
-    with SummaryWriter(log_dir=str(out / "tensorboard")) as writer:
-        for key, value in _scalars(metrics):
-            writer.add_scalar(f"eval/{key}", value, 0)
-        writer.add_figure("eval/trajectories", fig, 0)
-
-
-def summary(metrics: dict[str, Any]) -> str:
-    """A few lines a person reads: safety and task figures side by side.
-
-    With `events` (`closed_loop_metrics`), one line per event kind: the periods spent in it and its
-    entries (new excursions), each as count k, k / E per running period and k / N per episode with
-    Garwood's exact 95 % interval, then the trajectories with one at least, the mean excursion length
-    and, for the barrier levels, the periods / entries of each tower.
-    """
-    n = metrics["trajectories"]
-
-    def pct(r: dict[str, Any]) -> str:
-        lo, hi = r["ci95"]
-        return f"{r['count']}/{n} ({100 * r['rate']:.1f} %, 95 % CI {100 * lo:.2f}–{100 * hi:.2f} %)"
-
-    integ = metrics["integrator"]
-    lines = [
-        f"{metrics.get('name', 'experiment')}: {n} trajectories × {metrics['periods']} periods of "
-        f"{metrics['dt']} s "
-        f"({integ['method']}, {integ['substeps']} sub-steps), {metrics.get('wall_seconds', 0.0):.1f} s",
-        f"  violations     {pct(metrics['violations'])}; bridge-corrected rate "
-        f"{metrics['bridge_corrected_violation_rate']:.2e}; diverged {metrics['diverged']}",
-    ]
-    if "goal_reached" in metrics:
-        t, d = metrics["time_to_goal"], metrics["final_distance"]
-        t_text = "—" if t["mean"] is None else f"{t['mean']:.2f} s (median {t['median']:.2f} s)"
-        lines.append(f"  goal reached   {pct(metrics['goal_reached'])}; time to goal {t_text}")
-        if "at_goal_at_T" in metrics:
-            lines.append(f"  at goal at T   {pct(metrics['at_goal_at_T'])}")
-        lines.append(f"  final distance {d['mean']:.3f} ± {d['std']:.3f}")
-    if "step_rates" in metrics:
-        r = {k: 100 * v for k, v in metrics["step_rates"].items()}
-        lines.append(
-            f"  steps          recovery {r['recovery']:.2f} %, infeasible {r['infeasible']:.2f} %, "
-            f"off Lyapunov domain {r['off_lyapunov_domain']:.2f} %, certified {r['certified']:.2f} %"
-        )
-    if metrics.get("safeguards"):
-        g, running = metrics["safeguards"], metrics["step_rates"]["periods_running"]
-        lines.append(
-            f"  QP safeguards  δ weight capped in {g.get('slack_weight_capped', 0)}, target moved toward "
-            f"the box in {g.get('target_scaled', 0)}, final check failed in {g.get('check_failed', 0)} "
-            f"of {running} periods"
-        )
-    labels = {
-        "infeasible": "infeasible",
-        "recovery": "recovery",
-        "off_lyapunov_domain": "off Lyapunov",
-        "level_below_zero": "level ψ ≤ 0",
-    }
-
-    def fig(c: dict[str, Any]) -> str:
-        # a count k of periods or entries: k / E per running period and k / N per episode, Garwood 95 %
-        p, e = c["per_period"], c["per_episode"]
-        return (
-            f"{c['count']} ({p['rate']:.2e}/period, 95 % CI {p['ci95'][0]:.2e}–{p['ci95'][1]:.2e}; "
-            f"{e['rate']:.3g}/episode, {e['ci95'][0]:.3g}–{e['ci95'][1]:.3g})"
-        )
-
-    for kind, ev in metrics.get("events", {}).items():
-        length = "" if ev["mean_duration"] is None else f", {ev['mean_duration']:.2f} periods each"
-        if "by_barrier" in ev:  # periods / entries of each tower
-            length += "; by tower " + ", ".join(f"{b['periods']}/{b['entries']}" for b in ev["by_barrier"])
-        lines.append(
-            f"  {labels.get(kind, kind):<14} periods {fig(ev['periods'])}, entries {fig(ev['entries'])}; "
-            f"in {ev['trajectories']['count']}/{n} trajectories{length}"
-        )
-    if "min_h" in metrics:
-        lines.append(
-            f"  min over time of h (worst trajectory) {[round(v, 4) for v in metrics['min_h']['worst']]}"
-        )
-    lines.append(f"  control effort ∫‖u‖²dt {metrics['control_effort']['mean']:.3g} (mean)")
-    return "\n".join(lines)
-
-
-def _scalars(metrics: dict[str, Any], prefix: str = ""):
-    for key, value in metrics.items():
-        if isinstance(value, dict):
-            yield from _scalars(value, f"{prefix}{key}/")
-        elif isinstance(value, bool):
-            continue
-        elif isinstance(value, int | float) and math.isfinite(value):
-            yield f"{prefix}{key}", value

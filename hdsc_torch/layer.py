@@ -185,8 +185,9 @@ class SafetyResult:
 
 
 @dataclass
-class _Rows:
-    """The towers' rows at a batch of states, with each tower's domain mask (float64)."""
+class TowerRows:
+    """The towers' top rows at a batch of states, with each tower's domain mask (float64): barrier tower k
+    asks a_k + b_kᵀu ≥ 0, the Lyapunov tower c + eᵀu + δ ≥ 0 (`SafetyLayer.rows`)."""
 
     a: torch.Tensor  # (B, K)
     b: torch.Tensor  # (B, K, m)
@@ -387,7 +388,7 @@ class SafetyLayer(nn.Module):
         )
 
     def _final_check(
-        self, rows: _Rows, u: torch.Tensor, out_dtype: torch.dtype
+        self, rows: TowerRows, u: torch.Tensor, out_dtype: torch.dtype
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """The returned control and its check, for every sample (tensor code, no host synchronisation).
 
@@ -420,7 +421,7 @@ class SafetyLayer(nn.Module):
 
     def _elastic_where_infeasible(
         self,
-        rows: _Rows,
+        rows: TowerRows,
         lyapunov_on: torch.Tensor,
         target: torch.Tensor,
         u: torch.Tensor,
@@ -438,7 +439,7 @@ class SafetyLayer(nn.Module):
             a, b, in_domain, margin, lyapunov_in_domain, lyapunov_on, target, u, delta, feasible, *lyap
         ):
             c, e = lyap if lyap else (None, None)
-            soft_rows = _Rows(a, b, in_domain, margin, c, e, lyapunov_in_domain)
+            soft_rows = TowerRows(a, b, in_domain, margin, c, e, lyapunov_in_domain)
             u_el, delta_el, _, _, _ = self._solve_qp(soft_rows, lyapunov_on, target, soft=True, traced=True)
             return torch.where(feasible[:, None], u, self._clip(u_el)), torch.where(feasible, delta, delta_el)
 
@@ -518,7 +519,15 @@ class SafetyLayer(nn.Module):
         return u_ref.to(torch.float64)
 
     # -- rows, domains and the target -----------------------------------------------------------------
-    def _rows(self, x: torch.Tensor, traced: bool = False) -> _Rows:
+    def rows(self, x: torch.Tensor, *, check: bool = True) -> TowerRows:
+        """Every tower's top row at states `x` (B, n) and where each tower is in its domain, as the QP
+        poses them; differentiable in x and in the gains. `x` is checked (shape, dtype, finite) unless
+        `check=False` (states of a rollout, whose rows the caller masks)."""
+        if check:
+            self._check_inputs(x, None)
+        return self._rows(x)
+
+    def _rows(self, x: torch.Tensor, traced: bool = False) -> TowerRows:
         """Every tower's top row at the checked states `x`, and where each tower is in its domain."""
         B, m, f64 = x.shape[0], self.system.control_dim, torch.float64
         a_rows, b_rows, masks, margins = [], [], [], []
@@ -538,8 +547,8 @@ class SafetyLayer(nn.Module):
         if not a_rows:
             empty = torch.zeros(B, 0, dtype=torch.bool, device=x.device)
             none = x.new_zeros(B, 0, dtype=f64)
-            return _Rows(none, x.new_zeros(B, 0, m, dtype=f64), empty, none, c, e, lyapunov_in_domain)
-        return _Rows(
+            return TowerRows(none, x.new_zeros(B, 0, m, dtype=f64), empty, none, c, e, lyapunov_in_domain)
+        return TowerRows(
             torch.stack(a_rows, 1),
             torch.stack(b_rows, 1),
             torch.stack(masks, 1),
@@ -549,7 +558,7 @@ class SafetyLayer(nn.Module):
             lyapunov_in_domain,
         )
 
-    def _target(self, rows: _Rows, recovery: torch.Tensor, u_ref: torch.Tensor) -> torch.Tensor:
+    def _target(self, rows: TowerRows, recovery: torch.Tensor, u_ref: torch.Tensor) -> torch.Tensor:
         """The control the QP stays closest to: u_ref, or a recovery / Lyapunov-fallback vertex (B, m)."""
         target = u_ref
         if self.lyapunov is not None and self.lyapunov_fallback == "recover":
@@ -605,7 +614,12 @@ class SafetyLayer(nn.Module):
         return centre, half, Qs / q_hat, q_hat
 
     def _solve_qp(
-        self, rows: _Rows, lyapunov_on: torch.Tensor, target: torch.Tensor, soft: bool, traced: bool = False
+        self,
+        rows: TowerRows,
+        lyapunov_on: torch.Tensor,
+        target: torch.Tensor,
+        soft: bool,
+        traced: bool = False,
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """Assemble `min ½zᵀHz + qᵀz s.t. Gz ≤ h` in box units, z = (û, [δ̂], [s_1 … s_K]), and solve it.
 
@@ -932,11 +946,11 @@ def _unit(v: torch.Tensor) -> torch.Tensor:
     return torch.where(norm > 0, v / norm.clamp_min(1e-300), torch.zeros_like(v))
 
 
-def _take(rows: _Rows, idx: torch.Tensor) -> _Rows:
+def _take(rows: TowerRows, idx: torch.Tensor) -> TowerRows:
     def pick(t: torch.Tensor | None) -> torch.Tensor | None:
         return None if t is None else t[idx]
 
-    return _Rows(
+    return TowerRows(
         rows.a[idx],
         rows.b[idx],
         rows.in_domain[idx],

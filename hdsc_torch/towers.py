@@ -293,9 +293,15 @@ class _Tower(nn.Module):
             self._relative_degree_checked = True
         return ev
 
-    def levels(self, x: torch.Tensor) -> torch.Tensor:
-        """The tower's levels below the top row at `x` (B, n), one column per level."""
-        return self.evaluate(x).levels
+    def levels(self, x: torch.Tensor, *, validate: bool = True) -> torch.Tensor:
+        """The tower's levels below the top row at `x` (B, n), one column per level (B, r).
+
+        With `validate=False` a state outside the domain is not an error (its levels are what is judged,
+        e.g. by `hdsc_torch.admissibility`), and neither the top row nor the relative degree is evaluated."""
+        if validate:
+            return self.evaluate(x).levels
+        self.system.check_state(x)
+        return self._engine.evaluate(x.to(self.dtype), with_lie=False).levels
 
     def constraint(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The top row `(a, b)`: a (B,), b (B, m), meaning a + bᵀu ≥ 0."""

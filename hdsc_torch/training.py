@@ -58,6 +58,7 @@ from hdsc_torch._config import ConfigError, check_count, check_option, check_pos
 from hdsc_torch._io import write_atomic, write_text_atomic
 from hdsc_torch.evaluation import closed_loop_metrics
 from hdsc_torch.experiment import TEST_EPISODES, VAL_EPISODES, Experiment, merge_rollouts
+from hdsc_torch.reporting import before_after_table
 from hdsc_torch.sim import Backprop, Rollout
 
 __all__ = [
@@ -271,10 +272,10 @@ class SafetyLearner(pl.LightningModule):
         The same values as the rollout's own terms; for k ≥ 1 the gradient reaches θ only through x_k and
         u_k. At a fixed state every level grows with α_i and the top row's box shortfall shrinks (measured
         at the infeasible states of the learned three-obstacle car: ∂(violation)/∂log α_0 ≈ −175 … −200,
-        docs/devnotes/closed_loop.md §7), so the rollout's own terms ask for larger α, which makes the car approach
-        faster and meet more such states; judged at fixed gains they can only ask the closed loop to avoid
-        them. At x_0 the direct term is the right one: only the gains can keep x_0 inside ∩C_i (a frozen
-        judge let a run move x_0 out of C_1 of the first obstacle). One batched tower evaluation at the
+        docs/devnotes/closed_loop.md §7), so the rollout's own terms ask for larger α, which makes the car
+        approach faster and meet more such states; judged at fixed gains they can only ask the closed loop
+        to avoid them. At x_0 the direct term is the right one: only the gains can keep x_0 inside ∩C_i (a
+        frozen judge let a run move x_0 out of C_1 of the first obstacle). One batched tower evaluation at the
         S·B visited states, without gradients into θ.
         """
         S, B, n = traj.x.shape[0] - 1, traj.x.shape[1], traj.x.shape[2]
@@ -451,6 +452,24 @@ class SafetyLearner(pl.LightningModule):
         if batch_idx == 0:
             self._log_figures(traj)
 
+    def on_validation_epoch_end(self) -> None:
+        """Without a progress bar (`trainer.enable_progress_bar: false`, a log file), one line per
+        validation, so that a long fit is never silent until its end."""
+        trainer = self.trainer
+        if trainer.sanity_checking or trainer.progress_bar_callback is not None or not trainer.is_global_zero:
+            return
+        m = {k: float(v) for k, v in trainer.callback_metrics.items() if k.startswith("val/")}
+        if "val/objective" not in m:
+            return
+        print(
+            f"step {self.global_step}/{trainer.max_steps}: val/objective {m['val/objective']:.4g}, "
+            f"violations {m.get('val/violation_rate', math.nan):.3f}, goal reached "
+            f"{m.get('val/goal_reached_rate', math.nan):.3f}, at the goal at T "
+            f"{m.get('val/at_goal_rate', math.nan):.3f}, "
+            f"skipped steps {self._skipped_total}",
+            flush=True,
+        )
+
     def on_test_epoch_start(self) -> None:
         self._test_rollouts: list = []
         self._test_start = time.perf_counter()
@@ -519,7 +538,7 @@ class SafetyLearner(pl.LightningModule):
 
 
 class _RowsOf(torch.nn.Module):
-    """The layer's tower rows at states it has checked (`SafetyLayer._rows`), as a module for
+    """The layer's tower rows at the visited states (`SafetyLayer.rows`), as a module for
     `torch.func.functional_call` (`SafetyLearner._frozen_safety_terms`)."""
 
     def __init__(self, layer: torch.nn.Module):
@@ -527,7 +546,7 @@ class _RowsOf(torch.nn.Module):
         self.layer = layer
 
     def forward(self, x: torch.Tensor):
-        return self.layer._rows(x)
+        return self.layer.rows(x, check=False)
 
 
 class EpisodeData(pl.LightningDataModule):
@@ -716,7 +735,7 @@ class LayerExport(pl.Callback):
             else f"the last step ({source['step']})"
         )
         print(f"\nlearned safety layer written to {path}, from {origin}")
-        print(_before_after(self.before, after))
+        print(before_after_table(self.before, after))
 
     @staticmethod
     def _held_out(trainer: pl.Trainer, pl_module: SafetyLearner) -> dict[str, Any]:
@@ -729,53 +748,6 @@ class LayerExport(pl.Callback):
             _, metrics = pl_module.experiment.held_out(n, batch)
         pl_module.train(was_training)
         return metrics
-
-
-def _before_after(before: dict[str, Any] | None, after: dict[str, Any]) -> str:
-    """The held-out figures before and after the fit, a Markdown table; infeasible and recovery as
-    "periods / entries of E" (periods spent in the event, new excursions into it, running periods E;
-    `hdsc_torch.evaluation.event_statistics`), with the per-period rates of both."""
-
-    def events(m: dict[str, Any], key: str) -> str:
-        ev = m.get("events", {}).get(key)
-        if ev is None:
-            return _steps(m.get("step_rates", {}), key)
-        p, e = ev["periods"], ev["entries"]
-        n = m["step_rates"]["periods_running"]
-        return (
-            f"{p['count']} / {e['count']} of {n} "
-            f"({p['per_period']['rate']:.1e} / {e['per_period']['rate']:.1e})"
-        )
-
-    def row(name: str, m: dict[str, Any] | None) -> str:
-        if m is None:
-            return f"| {name} | — | — | — | — | — | — | — | — |"
-        v, g, r = m["violations"], m["goal_reached"], m.get("step_rates", {})
-        a = m.get("at_goal_at_T", {"count": 0, "ci95": [0.0, 0.0]})
-        t = m["time_to_goal"]["mean"]
-        return (
-            f"| {name} | {v['count']}/{m['trajectories']} (≤ {100 * v['ci95'][1]:.2f} %) | "
-            f"{g['count']}/{m['trajectories']} ({100 * g['ci95'][0]:.1f}–{100 * g['ci95'][1]:.1f} %) | "
-            f"{a['count']}/{m['trajectories']} ({100 * a['ci95'][0]:.1f}–{100 * a['ci95'][1]:.1f} %) | "
-            f"{'—' if t is None else f'{t:.2f} s'} | {m['final_distance']['mean']:.3f} | "
-            f"{events(m, 'infeasible')} | {events(m, 'recovery')} | {_steps(r, 'off_lyapunov_domain')} |"
-        )
-
-    head = (
-        "| held-out | collisions (95 % upper) | goal reached (95 % CI) | at the goal at T (95 % CI) "
-        "| time to goal | final distance | infeasible periods / entries | recovery periods / entries "
-        "| off-Lyapunov-domain steps |"
-    )
-    rows = [row("before", before), row("after", after)]
-    return "\n".join([head, "|---|---|---|---|---|---|---|---|---|", *rows])
-
-
-def _steps(rates: dict[str, Any], key: str) -> str:
-    """A step rate as 'count / periods (rate)'."""
-    n = rates.get("periods_running", 0)
-    if not n:
-        return "—"
-    return f"{round(rates[key] * n)}/{n} ({rates[key]:.1e})"
 
 
 def _tensorboard(module: pl.LightningModule):

@@ -7,8 +7,8 @@ closed-loop trajectories, and its value at and before every infeasible period.
 Rolls out the config's held-out test episodes (the layer file replaces the config's layer when given),
 re-solves the layer at every running state (no gradients), and prints the infeasible and recovery period
 counts, per barrier the quantiles over trajectories of the minimum over time of κ, and each infeasible
-period (its trajectory, state, κ and the κ of the period before). The figures of `docs/devnotes/closed_loop.md` §7
-("the box headroom is a cliff") come from this script.
+period (its trajectory, state, κ and the κ of the period before). The figures of
+`docs/devnotes/closed_loop.md` §7 ("the box headroom is a cliff") come from this script.
 """
 
 from __future__ import annotations

@@ -12,8 +12,8 @@ import torch
 from hdsc_torch.evaluation import closed_loop_metrics, entries, event_masks, poisson_interval
 from hdsc_torch.experiment import Experiment, load_config, summary
 from hdsc_torch.integrators import Integrator
+from hdsc_torch.reporting import before_after_table
 from hdsc_torch.sim import Rollout
-from hdsc_torch.training import _before_after
 
 CONFIGS = Path(__file__).parent.parent / "configs"
 S, B, K = 6, 3, 2
@@ -169,7 +169,7 @@ def test_the_interval_needs_no_scipy():
 
 
 def _with_task_figures(metrics: dict) -> dict:
-    """The task keys `_before_after` reads, for a rollout made without a goal."""
+    """The task keys `before_after_table` reads, for a rollout made without a goal."""
     n = metrics["trajectories"]
     empty = {"count": 0, "rate": 0.0, "ci95": [0.0, 0.9]}
     return {
@@ -195,7 +195,7 @@ def test_summary_and_before_after_show_periods_and_entries():
     assert f"95 % CI {lo:.2e}–{hi:.2e}" in lines["recovery"]
     assert "by tower 2/2, 3/2" in lines["level"]
     assert "periods 4 " in lines["off"] and "in 1/3 trajectories, 4.00 periods each" in lines["off"]
-    table = _before_after(None, _with_task_figures(metrics))
+    table = before_after_table(None, _with_task_figures(metrics))
     head, rule, before, after = table.splitlines()
     assert before.startswith("| before | — |")
     assert "infeasible periods / entries" in head and "recovery periods / entries" in head
@@ -237,7 +237,9 @@ def test_a_closed_loop_counts_events_as_a_plain_loop_does():
     assert metrics["events"]["recovery"]["entries"]["count"] > 0
     assert "entries" in summary(metrics)
     inf, n = metrics["events"]["infeasible"], metrics["step_rates"]["periods_running"]
-    assert f"| {inf['periods']['count']} / {inf['entries']['count']} of {n} (" in _before_after(None, metrics)
+    assert f"| {inf['periods']['count']} / {inf['entries']['count']} of {n} (" in before_after_table(
+        None, metrics
+    )
 
 
 def test_the_qp_safeguards_are_counted_and_printed():

@@ -77,7 +77,8 @@ def test_config_round_trip(system):
 
 
 def test_unknown_system_class():
-    with pytest.raises(ValueError, match=r"system class 'Nope' is not defined; the defined ones are \[.*'Unicycle'.*\]"):
+    pattern = r"system class 'Nope' is not defined; the defined ones are \[.*'Unicycle'.*\]"
+    with pytest.raises(ValueError, match=pattern):
         build_system({"class": "Nope", "kwargs": {}})
     with pytest.raises(ValueError, match=r"system class Unicycle kwargs has unknown key 'sigmaa'"):
         build_system({"class": "Unicycle", "kwargs": {"sigmaa": 0.1}})

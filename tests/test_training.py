@@ -683,3 +683,21 @@ def test_last_or_none_starts_afresh_and_test_without_a_checkpoint_says_what_it_m
     capsys.readouterr()
     main(["test", *common])
     assert "no --ckpt_path given, so this measures the config's initial gains" in capsys.readouterr().err
+
+
+def test_fit_without_a_progress_bar_prints_a_line_per_validation(tmp_path, capsys):
+    """`enable_progress_bar: false` (the smoke config): each validation prints its step and figures."""
+    from hdsc_torch.cli import main
+
+    common = [
+        "--config",
+        str(SMOKE),
+        "--trainer.default_root_dir",
+        str(tmp_path),
+        "--data.test_episodes",
+        "4",
+    ]
+    main(["fit", *common, "--trainer.max_steps", "2", "--trainer.val_check_interval", "1"])
+    out = capsys.readouterr().out
+    assert "step 1/2: val/objective" in out and "step 2/2: val/objective" in out
+    assert "at the goal at T" in out
