@@ -171,6 +171,8 @@ class _Tower(nn.Module):
         self.dtype = dtype
         #: h or V_0 as given; an nn.Module is registered, so that its parameters are part of the tower
         self.function = function
+        if callable(getattr(function, "bind", None)):
+            function.bind(system)  # a StateFunction that reads the dynamics (BacksteppingLyapunov)
         self._root_name = root_name
         if weight_name is not None:  # an HOCBF tower has no weights
             w = _positive_vector(weights, n_steps, weight_name, dtype)

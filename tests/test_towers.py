@@ -11,6 +11,7 @@ from torch.func import functional_call
 
 from hdsc_torch import BarrierTower, LyapunovTower
 from hdsc_torch.classk import Cubic, Linear
+from hdsc_torch.functions import BacksteppingLyapunov
 from hdsc_torch.systems import ChainOfIntegrators, ElasticTwoLink, Unicycle
 
 D = torch.float64
@@ -159,6 +160,42 @@ def test_lyapunov_r1_is_margin_minus_generator(engine):
     torch.testing.assert_close(c, 0.5 - 0.5 * 0.1**2 * torch.ones_like(v), rtol=1e-13, atol=0)
     torch.testing.assert_close(e, torch.stack([torch.zeros_like(v), -v], dim=1), rtol=1e-13, atol=0)
     assert tower.levels(x).shape == (6, 0)
+
+
+@ENGINES
+def test_backstepping_lyapunov_r1_matches_sympy(engine):
+    """V_0 = ½‖e‖² + ½k‖f_I + λe‖² on the car (f_I = v (sin θ, cos θ)): the r_l = 1 row against sympy, with
+    the drift read from the tower's system (`StateFunction.bind`) and the Itô term of Σ = σG."""
+    car = Unicycle(sigma=0.1)
+    V0 = BacksteppingLyapunov(goal=[4.0, 4.0], dims=[0, 1], gain=0.7, weight=1.3)
+    tower = LyapunovTower(car, V0, 1, d=0.02, decay=1.5, engine=engine)
+    x = car_states(8)
+    c, e = tower.constraint(x)
+
+    xs, f, G, S = sympy_car(0.1)
+    ex, ey = xs[0] - 4, xs[1] - 4
+    V = (ex**2 + ey**2) / 2 + sp.Rational(13, 20) * (
+        (f[0] + sp.Rational(7, 10) * ex) ** 2 + (f[1] + sp.Rational(7, 10) * ey) ** 2
+    )
+    _, sc, se = lyapunov_rows(V, xs, f, G, S, sp.Rational(1, 50), [], [], decay=sp.Rational(3, 2))
+    _, ref_c, ref_e = evaluate_sympy(xs, [], sc, se, x)
+    assert_rows_close(c.detach(), ref_c)
+    assert_rows_close(e.detach(), ref_e)
+    # V_0 = 0 exactly at rest at the goal, > 0 elsewhere (moving at the goal, or at rest off it)
+    rest = torch.tensor([[4.0, 4.0, 0.3, 0.0], [4.0, 4.0, 0.3, 0.5], [3.9, 4.0, 0.3, 0.0]], dtype=D)
+    values = V0(rest)
+    assert values[0] == 0 and (values[1:] > 0).all()
+
+
+def test_backstepping_lyapunov_needs_a_system_and_valid_gains():
+    V0 = BacksteppingLyapunov(goal=[4.0, 4.0])
+    with pytest.raises(RuntimeError, match="bind"):
+        V0(torch.zeros(2, 4, dtype=D))
+    for bad in (0.0, -1.0, float("inf"), float("nan"), True):
+        with pytest.raises(ValueError, match="gain"):
+            BacksteppingLyapunov(goal=[4.0, 4.0], gain=bad)
+        with pytest.raises(ValueError, match="weight"):
+            BacksteppingLyapunov(goal=[4.0, 4.0], weight=bad)
 
 
 @ENGINES
