@@ -94,13 +94,13 @@ def main(argv: list[str] | None = None) -> None:
         held = torch.Generator().manual_seed(12345)  # other Brownian paths than training's
         roll = simulate(system, policy.solve, x0.expand(args.trajectories, 2).clone(), args.T, dt, [h], held)
     m = closed_loop_metrics(roll, goal)
-    v, r, steps = m["violations"], m["goal_reached"], m["step_rates"]
+    v, r, steps = m.violations, m.goal_reached, m.step_rates
     print(
-        f"held-out: violations {v['count']}/{m['trajectories']} (95 % CI {100 * v['ci95'][0]:.2f}–"
-        f"{100 * v['ci95'][1]:.2f} %), goal reached {r['count']}/{m['trajectories']}, final distance "
-        f"{m['final_distance']['mean']:.3f} ± {m['final_distance']['std']:.3f} m, certified "
-        f"{100 * steps['certified']:.2f} % of periods, recovery {100 * steps['recovery']:.2f} %, "
-        f"infeasible {100 * steps['infeasible']:.2f} %"
+        f"held-out: violations {v.count}/{m.trajectories} (95 % CI {100 * v.ci95_low:.2f}–"
+        f"{100 * v.ci95_high:.2f} %), goal reached {r.count}/{m.trajectories}, final distance "
+        f"{m.final_distance.mean:.3f} ± {m.final_distance.std:.3f} m, certified "
+        f"{100 * steps.certified:.2f} % of periods, recovery {100 * steps.recovery:.2f} %, "
+        f"infeasible {100 * steps.infeasible:.2f} %"
     )
     print(f"total {time.perf_counter() - start:.1f} s")
 

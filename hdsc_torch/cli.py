@@ -165,10 +165,9 @@ class SafetyCLI(LightningCLI):
         metrics = getattr(self.model, "test_metrics", None)
         if metrics is None or not self.trainer.is_global_zero:
             return
-        metrics = {"name": _name(self), **metrics}
-        metrics.setdefault("wall_seconds", 0.0)
+        metrics = metrics.replace(name=_name(self), wall_seconds=metrics.wall_seconds or 0.0)
         out = Path(self.trainer.log_dir or ".") / "test_metrics.json"
-        write_text_atomic(out, json.dumps(metrics, indent=2) + "\n")
+        write_text_atomic(out, json.dumps(metrics.to_dict(), indent=2) + "\n")
         print(summary(metrics))
         print(f"test metrics written to {out}")
 

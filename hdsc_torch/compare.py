@@ -55,9 +55,20 @@ from hdsc_torch._errors import console, run_command
 from hdsc_torch._io import write_atomic, write_text_atomic
 from hdsc_torch.experiment import Experiment, check_count, load_config, set_dotted
 from hdsc_torch.layer import load_safety_layer
+from hdsc_torch.metrics import ClosedLoopMetrics
+from hdsc_torch.reporting import (
+    Column,
+    number,
+    of_n,
+    periods_entries,
+    rate_ci,
+    step_count,
+    table_cells,
+    to_markdown,
+)
 from hdsc_torch.sim import Rollout
 
-__all__ = ["Controller", "Suite", "compare", "main", "markdown_table"]
+__all__ = ["COLUMNS", "Controller", "Suite", "compare", "main", "markdown_table", "table_rows"]
 
 _NAME = re.compile(r"^[A-Za-z0-9_.-]+$")
 
@@ -172,7 +183,7 @@ def build_experiment(suite: Suite, controller: Controller) -> Experiment:
 
 def compare(
     suite: Suite, trajectories: int | None = None, *, progress: bool | None = None, batch: int = 250
-) -> tuple[dict[str, Rollout], dict[str, dict[str, Any]], Experiment]:
+) -> tuple[dict[str, Rollout], dict[str, ClosedLoopMetrics], Experiment]:
     """Roll every controller out on the same held-out episodes; returns the rollouts and metrics by
     controller name, and the base experiment (whose safe sets measured them). `batch`: episodes rolled out
     together (`Experiment.held_out`); each episode's start and noise depend on its id only, so it changes
@@ -190,70 +201,50 @@ def compare(
         with torch.no_grad():
             roll, m = experiment.held_out(n, batch, progress=progress, monitor=monitor)
         rolls[controller.name] = roll
-        metrics[controller.name] = {"label": controller.label, **m}
+        metrics[controller.name] = m.replace(label=controller.label)
     return rolls, metrics, base
 
 
-_COLUMNS = [
-    ("controller", lambda m: m["label"]),
-    ("violations", lambda m: f"{m['violations']['count']}/{m['trajectories']}"),
-    ("violation rate (95 % CI)", lambda m: _ci(m["violations"])),
-    ("bridge-corrected rate", lambda m: f"{m['bridge_corrected_violation_rate']:.2e}"),
-    ("goal reached (95 % CI)", lambda m: f"{m['goal_reached']['count']}/{m['trajectories']} "
-     f"({_ci(m['goal_reached'])})"),
-    ("at the goal at T (95 % CI)", lambda m: f"{m['at_goal_at_T']['count']}/{m['trajectories']} "
-     f"({_ci(m['at_goal_at_T'])})" if "at_goal_at_T" in m else "—"),
-    ("time to goal (s)", lambda m: _num(m["time_to_goal"]["mean"], ".2f")),
-    ("final distance", lambda m: f"{m['final_distance']['mean']:.3f} ± {m['final_distance']['std']:.3f}"),
-    ("min h (worst)", lambda m: ", ".join(f"{v:.3g}" for v in m.get("min_h", {}).get("worst", [])) or "—"),
+#: the comparison table's columns, after the controller's label (`hdsc_torch.reporting.table_cells`)
+COLUMNS = [
+    Column("violations", lambda m: of_n(m.violations)),
+    Column("violation rate (95 % CI)", lambda m: rate_ci(m.violations)),
+    Column("bridge-corrected rate", lambda m: number(m.bridge_corrected_violation_rate, ".2e")),
+    Column("goal reached (95 % CI)", lambda m: f"{of_n(m.goal_reached)} ({rate_ci(m.goal_reached)})"),
+    Column(
+        "at the goal at T (95 % CI)",
+        lambda m: "—" if m.at_goal_at_T is None else f"{of_n(m.at_goal_at_T)} ({rate_ci(m.at_goal_at_T)})",
+    ),
+    Column("time to goal (s)", lambda m: number(m.time_to_goal.mean, ".2f")),
+    Column("final distance", lambda m: f"{m.final_distance.mean:.3f} ± {m.final_distance.std:.3f}"),
+    Column(
+        "min h (worst)", lambda m: ", ".join(f"{v:.3g}" for v in (m.min_h.worst if m.min_h else ())) or "—"
+    ),
     # periods spent in the event / its entries (new excursions), of the running periods
-    ("infeasible periods / entries", lambda m: f"{m['events']['infeasible']['periods']['count']} / "
-     f"{m['events']['infeasible']['entries']['count']} of {m['step_rates']['periods_running']}"
-     if "events" in m else _step(m, "infeasible")),
-    ("recovery periods / entries", lambda m: f"{m['events']['recovery']['periods']['count']} / "
-     f"{m['events']['recovery']['entries']['count']} of {m['step_rates']['periods_running']}"
-     if "events" in m else _step(m, "recovery")),
-    ("off-Lyapunov-domain steps", lambda m: _step(m, "off_lyapunov_domain")),
-    ("effort ∫‖u‖²dt", lambda m: f"{m['control_effort']['mean']:.3g}"),
-    ("wall (s)", lambda m: f"{m['wall_seconds']:.1f}"),
-]  # fmt: skip
+    Column("infeasible periods / entries", lambda m: periods_entries(m, "infeasible")),
+    Column("recovery periods / entries", lambda m: periods_entries(m, "recovery")),
+    Column("off-Lyapunov-domain steps", lambda m: step_count(m, "off_lyapunov_domain")),
+    Column("effort ∫‖u‖²dt", lambda m: f"{m.control_effort.mean:.3g}"),
+    Column("wall (s)", lambda m: f"{m.wall_seconds:.1f}"),
+]
 
 
-def _ci(r: dict[str, Any]) -> str:
-    lo, hi = r["ci95"]
-    return f"{100 * r['rate']:.2f} % ({100 * lo:.2f}–{100 * hi:.2f} %)"
+def table_rows(metrics: dict[str, ClosedLoopMetrics]) -> list[list[str]]:
+    """The header and one row per controller (labelled by its `label`, else its name), as strings."""
+    rows = [(name if m.label is None else m.label, m) for name, m in metrics.items()]
+    return table_cells(rows, COLUMNS, "controller")
 
 
-def _num(value: float | None, spec: str) -> str:
-    return "—" if value is None else format(value, spec)
-
-
-def _step(m: dict[str, Any], key: str) -> str:
-    rates = m.get("step_rates")
-    if not rates:
-        return "—"
-    n = rates["periods_running"]
-    return f"{round(rates[key] * n)}/{n}"
-
-
-def table_rows(metrics: dict[str, dict[str, Any]]) -> list[list[str]]:
-    """The header and one row per controller, as strings."""
-    return [[c for c, _ in _COLUMNS]] + [[fn(m) for _, fn in _COLUMNS] for m in metrics.values()]
-
-
-def markdown_table(metrics: dict[str, dict[str, Any]]) -> str:
+def markdown_table(metrics: dict[str, ClosedLoopMetrics]) -> str:
     """The metrics table in Markdown."""
-    head, *rows = table_rows(metrics)
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    lines += ["| " + " | ".join(r) + " |" for r in rows]
-    return "\n".join(lines) + "\n"
+    return to_markdown(table_rows(metrics)) + "\n"
 
 
 def write_results(
     output: str | Path,
     suite: Suite,
     rolls: dict[str, Rollout],
-    metrics: dict[str, dict[str, Any]],
+    metrics: dict[str, ClosedLoopMetrics],
     base: Experiment,
 ) -> None:
     """metrics.csv / .md / .json, bands.png, samples.png and TensorBoard events under `output`."""
@@ -268,9 +259,9 @@ def write_results(
     csv.writer(buffer).writerows(table_rows(metrics))
     write_text_atomic(out / "metrics.csv", buffer.getvalue())
     write_text_atomic(out / "metrics.md", markdown_table(metrics))
-    record = {"suite": str(suite.path), "controllers": metrics}
+    record = {"suite": str(suite.path), "controllers": {k: m.to_dict() for k, m in metrics.items()}}
     write_text_atomic(out / "metrics.json", json.dumps(record, indent=2) + "\n")
-    labels = {name: metrics[name]["label"] for name in rolls}
+    labels = {name: metrics[name].label for name in rolls}
     figures = {
         "bands": band_figure(rolls, labels, base.goal, base.layer.system),
         "samples": samples_figure(rolls, labels, base.goal, base.layer),
@@ -285,12 +276,12 @@ def write_results(
             writer.add_figure(f"compare/{name}", fig, 0)
 
 
-def main(argv: list[str] | None = None) -> dict[str, dict[str, Any]]:
+def main(argv: list[str] | None = None) -> dict[str, ClosedLoopMetrics]:
     """Run `hdsc-compare` on `argv` (default: the command line); one-line errors (`--debug`: traceback)."""
     return run_command(_main, argv, "hdsc-compare")
 
 
-def _main(argv: list[str]) -> dict[str, dict[str, Any]]:
+def _main(argv: list[str]) -> dict[str, ClosedLoopMetrics]:
     parser = argparse.ArgumentParser(
         prog="hdsc-compare", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )

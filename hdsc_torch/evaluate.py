@@ -30,6 +30,7 @@ from hdsc_torch._errors import console, run_command
 from hdsc_torch.experiment import Experiment, load_config, set_dotted, summary, write_outputs
 from hdsc_torch.functions import StateFunction, build_function
 from hdsc_torch.layer import SafetyLayer, load_safety_layer
+from hdsc_torch.metrics import ClosedLoopMetrics
 from hdsc_torch.systems.base import ControlAffineSDE, build_system
 
 
@@ -71,12 +72,12 @@ def _check_world(
         )
 
 
-def main(argv: list[str] | None = None) -> dict[str, Any]:
+def main(argv: list[str] | None = None) -> ClosedLoopMetrics:
     """Run `hdsc-evaluate` on `argv` (default: the command line); one-line errors (`--debug`: traceback)."""
     return run_command(_main, argv, "hdsc-evaluate")
 
 
-def _main(argv: list[str]) -> dict[str, Any]:
+def _main(argv: list[str]) -> ClosedLoopMetrics:
     parser = argparse.ArgumentParser(
         prog="hdsc-evaluate", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
@@ -114,12 +115,11 @@ def _main(argv: list[str]) -> dict[str, Any]:
     if n is None:
         n = (config.get("data") or {}).get("test_episodes", 1000)
     roll, metrics = experiment.held_out(n, progress=None, monitor=monitor)
-    metrics = {
-        "name": args.config.stem,
-        "layer": str(args.layer) if args.layer else "the config's",
-        "violations_counted_against": [f.config() for f in monitor],
-        **metrics,
-    }
+    metrics = metrics.replace(
+        name=args.config.stem,
+        layer=str(args.layer) if args.layer else "the config's",
+        violations_counted_against=tuple(f.config() for f in monitor),
+    )
     output = args.output or Path("runs") / args.config.stem / "evaluate"
     write_outputs(output, experiment, roll, metrics)
     print(summary(metrics))

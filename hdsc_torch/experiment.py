@@ -40,7 +40,7 @@ from hdsc_torch._config import (
 from hdsc_torch.controllers import Policy, build_controller
 from hdsc_torch.integrators import Integrator
 from hdsc_torch.layer import SafetyLayer, SafetyResult
-from hdsc_torch.metrics import closed_loop_metrics
+from hdsc_torch.metrics import ClosedLoopMetrics, closed_loop_metrics
 from hdsc_torch.reporting import summary, write_outputs
 from hdsc_torch.sim import Backprop, Controller, Rollout, simulate
 from hdsc_torch.task import Goal
@@ -334,7 +334,7 @@ class Experiment(nn.Module):
         *,
         progress: bool | None = False,
         monitor: Sequence[Callable[[torch.Tensor], torch.Tensor]] | None = None,
-    ) -> tuple[Rollout, dict[str, Any]]:
+    ) -> tuple[Rollout, ClosedLoopMetrics]:
         """Roll out the first `n` held-out test episodes in batches and measure them together (`monitor` as
         in `episode_rollout`)."""
         start = time.perf_counter()
@@ -343,9 +343,10 @@ class Experiment(nn.Module):
             self.episode_rollout(chunk, progress=progress, monitor=monitor) for chunk in ids.split(batch)
         ]
         roll = merge_rollouts(rollouts)
-        metrics = closed_loop_metrics(roll, self.goal)
-        metrics["wall_seconds"] = time.perf_counter() - start
-        metrics["episodes"] = f"held-out test ids {TEST_EPISODES} … {TEST_EPISODES + n - 1}, seed {self.seed}"
+        metrics = closed_loop_metrics(roll, self.goal).replace(
+            wall_seconds=time.perf_counter() - start,
+            episodes=f"held-out test ids {TEST_EPISODES} … {TEST_EPISODES + n - 1}, seed {self.seed}",
+        )
         return roll, metrics
 
 

@@ -11,17 +11,24 @@ entries (new excursions: periods in the event whose previous period was not). A 
 around 0 spends a Δt-invariant fraction of periods below it while its entries per period fall like √Δt;
 a one-period kick makes the two counts equal. A count k over an exposure E (running periods, or
 trajectories) is reported as a Poisson rate k / E with Garwood's exact interval (`poisson_interval`).
+
+**The record.** `closed_loop_metrics` returns a frozen `ClosedLoopMetrics` of typed sub-records (`Rate`,
+`SampleStatistics`, `StepRates`, `Safeguards`, `Events` of `EventStatistics`); `to_dict()` is the JSON of
+metrics.json, fit_metrics.json, test_metrics.json and a compare suite's metrics.json, key for key, and
+`ClosedLoopMetrics.from_dict` reads such a record back.
 """
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass, fields, replace
 from statistics import NormalDist
 from typing import TYPE_CHECKING, Any
 
 import torch
 
 if TYPE_CHECKING:
+    from hdsc_torch.integrators import Integrator
     from hdsc_torch.sim import Rollout
     from hdsc_torch.task import Goal
 
@@ -151,11 +158,6 @@ def poisson_interval(k: int, exposure: float = 1.0, confidence: float = 0.95) ->
     return lower / exposure, upper / exposure
 
 
-def rate(k: int, n: int) -> dict[str, Any]:
-    """`{count, rate, ci95}` of k events in n trials (Clopper–Pearson 95 %)."""
-    return {"count": k, "rate": k / n, "ci95": list(clopper_pearson(k, n))}
-
-
 def event_masks(rollout: Rollout) -> dict[str, torch.Tensor]:
     """The per-period events of a rollout: name → (S, B) bool, True where trajectory b ran period k
     (`Rollout.alive`) and the event held there; empty without `SafetyResult` flags.
@@ -188,17 +190,182 @@ def entries(event: torch.Tensor) -> torch.Tensor:
     return event & ~before
 
 
-def event_statistics(event: torch.Tensor, running: int | None = None) -> dict[str, Any]:
-    """The figures of one per-period event (S, N) (`event_masks`), over the N trajectories and E running
-    periods (`running`: `Rollout.alive.sum()`; default S · N):
+# -- the records --------------------------------------------------------------------------------------------
+# Each record is frozen plain data with `to_dict()` (the JSON that metrics.json, fit_metrics.json,
+# test_metrics.json and the compare suites' metrics.json hold, key for key) and `from_dict()` (the inverse).
 
-    - `periods`: k_p = Σ_{k,b} e_kb, the periods spent in the event;
-    - `entries`: k_e = Σ_{k,b} e_kb ∧ ¬e_{k−1,b}, the new excursions (`entries`);
-    - each as `{count, per_period: {rate: k / E, ci95}, per_episode: {rate: k / N, ci95}}`, the counts
-      taken as Poisson with Garwood's exact 95 % interval on the mean (`poisson_interval`);
-    - `trajectories`: the trajectories with at least one period in the event, `rate` (Clopper–Pearson);
-    - `mean_duration`: k_p / k_e, the mean length of an excursion in periods (None without one; an
-      excursion cut short by the horizon or a freeze counts as far as it ran).
+
+@dataclass(frozen=True)
+class Rate:
+    """k events in n independent trials (trajectories), with the Clopper–Pearson 95 % interval.
+
+    Attributes:
+        count: k, the trials in which the event occurred.
+        trials: n ≥ 1, the trials (not written to JSON: it is the metrics' `trajectories`).
+        ci95_low, ci95_high: the exact two-sided 95 % interval [p_lo, p_hi] ⊂ [0, 1] on the rate p
+            (`clopper_pearson`).
+    """
+
+    count: int
+    trials: int
+    ci95_low: float
+    ci95_high: float
+
+    @classmethod
+    def of(cls, k: int, n: int) -> Rate:
+        """k events in n trials, with their interval (`clopper_pearson`)."""
+        return cls(k, n, *clopper_pearson(k, n))
+
+    @property
+    def rate(self) -> float:
+        """p̂ = k / n, a fraction in [0, 1]."""
+        return self.count / self.trials
+
+    @property
+    def ci95(self) -> tuple[float, float]:
+        """(p_lo, p_hi)."""
+        return self.ci95_low, self.ci95_high
+
+    def to_dict(self) -> dict[str, Any]:
+        """`{count, rate, ci95: [lo, hi]}`."""
+        return {"count": self.count, "rate": self.rate, "ci95": [self.ci95_low, self.ci95_high]}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any], trials: int) -> Rate:
+        """The inverse of `to_dict`, given n (which the JSON holds once, as `trajectories`)."""
+        lo, hi = d["ci95"]
+        return cls(d["count"], trials, lo, hi)
+
+
+def rate(k: int, n: int) -> Rate:
+    """k events in n trials with their Clopper–Pearson 95 % interval (`Rate.of`)."""
+    return Rate.of(k, n)
+
+
+@dataclass(frozen=True)
+class PoissonRate:
+    """A count k over an exposure E as a rate λ̂ = k / E, with Garwood's exact 95 % interval on λ.
+
+    Attributes:
+        rate: k / E, events per unit of exposure (per running period, or per episode).
+        ci95_low, ci95_high: (μ_lo / E, μ_hi / E), μ the Poisson mean of k (`poisson_interval`).
+    """
+
+    rate: float
+    ci95_low: float
+    ci95_high: float
+
+    @property
+    def ci95(self) -> tuple[float, float]:
+        return self.ci95_low, self.ci95_high
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"rate": self.rate, "ci95": [self.ci95_low, self.ci95_high]}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> PoissonRate:
+        lo, hi = d["ci95"]
+        return cls(d["rate"], lo, hi)
+
+
+@dataclass(frozen=True)
+class EventCount:
+    """A count k of periods (or of entries) of one event, per running period and per episode.
+
+    Attributes:
+        count: k.
+        per_period: k / E over the E running periods (`Rollout.alive.sum()`).
+        per_episode: k / N over the N trajectories.
+    """
+
+    count: int
+    per_period: PoissonRate
+    per_episode: PoissonRate
+
+    @classmethod
+    def of(cls, k: int, running: int, trajectories: int) -> EventCount:
+        """k events over E = `running` periods and N = `trajectories` episodes, Garwood 95 %."""
+        lo, hi = poisson_interval(k)  # on the mean count μ, then per unit of exposure
+        E, N = running, trajectories
+        return cls(k, PoissonRate(k / E, lo / E, hi / E), PoissonRate(k / N, lo / N, hi / N))
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "count": self.count,
+            "per_period": self.per_period.to_dict(),
+            "per_episode": self.per_episode.to_dict(),
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> EventCount:
+        return cls(
+            d["count"], PoissonRate.from_dict(d["per_period"]), PoissonRate.from_dict(d["per_episode"])
+        )
+
+
+@dataclass(frozen=True)
+class TowerEvents:
+    """The barrier levels of one tower j at or below 0 (min_i ψ_i^j ≤ 0): `periods` spent there and its
+    `entries` (new excursions), counts over the running periods."""
+
+    periods: int
+    entries: int
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"periods": self.periods, "entries": self.entries}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> TowerEvents:
+        return cls(d["periods"], d["entries"])
+
+
+@dataclass(frozen=True)
+class EventStatistics:
+    """The figures of one per-period event e_kb (`event_masks`) over N trajectories and E running periods.
+
+    Attributes:
+        periods: k_p = Σ_{k,b} e_kb, the periods spent in the event (`EventCount`).
+        entries: k_e = Σ_{k,b} e_kb ∧ ¬e_{k−1,b}, the new excursions (`entries`).
+        trajectories: the trajectories with at least one period in the event (Clopper–Pearson).
+        mean_duration: k_p / k_e, the mean length of an excursion in periods (None without one; an
+            excursion cut short by the horizon or a freeze counts as far as it ran).
+        by_barrier: for `level_below_zero` only, the periods and entries of each tower j (K of them).
+    """
+
+    periods: EventCount
+    entries: EventCount
+    trajectories: Rate
+    mean_duration: float | None
+    by_barrier: tuple[TowerEvents, ...] | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        out = {
+            "periods": self.periods.to_dict(),
+            "entries": self.entries.to_dict(),
+            "trajectories": self.trajectories.to_dict(),
+            "mean_duration": self.mean_duration,
+        }
+        if self.by_barrier is not None:
+            out["by_barrier"] = [b.to_dict() for b in self.by_barrier]
+        return out
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any], trajectories: int) -> EventStatistics:
+        """The inverse of `to_dict`, given N (the metrics' `trajectories`)."""
+        by_barrier = d.get("by_barrier")
+        return cls(
+            EventCount.from_dict(d["periods"]),
+            EventCount.from_dict(d["entries"]),
+            Rate.from_dict(d["trajectories"], trajectories),
+            d["mean_duration"],
+            None if by_barrier is None else tuple(TowerEvents.from_dict(b) for b in by_barrier),
+        )
+
+
+def event_statistics(event: torch.Tensor, running: int | None = None) -> EventStatistics:
+    """The figures of one per-period event (S, N) (`event_masks`), over the N trajectories and E running
+    periods (`running`: `Rollout.alive.sum()`; default S · N): `EventStatistics`, the counts taken as
+    Poisson with Garwood's exact 95 % interval on the mean (`poisson_interval`).
 
     A frozen trajectory's periods are not running (`Rollout.alive`), and the masks of `event_masks` are
     False there: nothing after a freeze counts, in either figure.
@@ -208,25 +375,300 @@ def event_statistics(event: torch.Tensor, running: int | None = None) -> dict[st
     if E < 1 or N < 1:
         raise ValueError(f"need at least one running period and one trajectory, got E={E}, N={N}")
     k_p, k_e = int(event.sum()), int(entries(event).sum())
-
-    def counts(k: int) -> dict[str, Any]:
-        lo, hi = poisson_interval(k)  # on the mean count μ, then per unit of exposure
-        return {
-            "count": k,
-            "per_period": {"rate": k / E, "ci95": [lo / E, hi / E]},
-            "per_episode": {"rate": k / N, "ci95": [lo / N, hi / N]},
-        }
-
-    return {
-        "periods": counts(k_p),
-        "entries": counts(k_e),
-        "trajectories": rate(int(event.any(dim=0).sum()), N),
-        "mean_duration": k_p / k_e if k_e else None,
-    }
+    return EventStatistics(
+        periods=EventCount.of(k_p, E, N),
+        entries=EventCount.of(k_e, E, N),
+        trajectories=Rate.of(int(event.any(dim=0).sum()), N),
+        mean_duration=k_p / k_e if k_e else None,
+    )
 
 
-def closed_loop_metrics(rollout: Rollout, goal: Goal | None = None) -> dict[str, Any]:
-    """Safety and task figures of a rollout, side by side (plain data, JSON-ready).
+@dataclass(frozen=True)
+class Events:
+    """`EventStatistics` of each kind of `event_masks` (with the controller's `SafetyResult` flags).
+
+    Attributes:
+        infeasible: periods where the hard QP had no solution (u is the elastic one).
+        recovery: periods where some tower was out of its domain (u is the recovery control).
+        off_lyapunov_domain: periods off the Lyapunov function's domain.
+        level_below_zero: periods with a barrier level min_i ψ_i^j ≤ 0 of some tower (where the rollout
+            recorded `Rollout.margin`; None otherwise), with `by_barrier`.
+    """
+
+    infeasible: EventStatistics
+    recovery: EventStatistics
+    off_lyapunov_domain: EventStatistics
+    level_below_zero: EventStatistics | None = None
+
+    def items(self) -> list[tuple[str, EventStatistics]]:
+        """(kind, statistics) of every kind recorded, in the order above."""
+        names = ("infeasible", "recovery", "off_lyapunov_domain", "level_below_zero")
+        return [(n, getattr(self, n)) for n in names if getattr(self, n) is not None]
+
+    def to_dict(self) -> dict[str, Any]:
+        return {name: ev.to_dict() for name, ev in self.items()}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any], trajectories: int) -> Events:
+        _check_keys("events", d, {f.name for f in fields(cls)})
+        return cls(**{name: EventStatistics.from_dict(ev, trajectories) for name, ev in d.items()})
+
+
+@dataclass(frozen=True)
+class SampleStatistics:
+    """mean, σ (the sample standard deviation, n − 1; 0 for one value), min, median and max of a
+    per-trajectory quantity, in its units; all None where no trajectory has it (time to goal, never
+    reached)."""
+
+    mean: float | None
+    std: float | None
+    min: float | None
+    median: float | None
+    max: float | None
+
+    @classmethod
+    def of(cls, values: torch.Tensor) -> SampleStatistics:
+        """The statistics of a 1-D tensor (None where empty)."""
+        if values.numel() == 0:
+            return cls(None, None, None, None, None)
+        v = values.double()
+        return cls(
+            float(v.mean()),
+            float(v.std()) if v.numel() > 1 else 0.0,
+            float(v.min()),
+            float(v.median()),
+            float(v.max()),
+        )
+
+    def to_dict(self) -> dict[str, float | None]:
+        return {"mean": self.mean, "std": self.std, "min": self.min, "median": self.median, "max": self.max}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> SampleStatistics:
+        return cls(d["mean"], d["std"], d["min"], d["median"], d["max"])
+
+
+@dataclass(frozen=True)
+class BarrierMinima:
+    """min over time of each barrier function h_j along a trajectory, j = 1 … K (h > 0 is safe).
+
+    Attributes:
+        worst: min over trajectories of min_t h_j, one per barrier.
+        mean: the mean over trajectories of min_t h_j, one per barrier.
+    """
+
+    worst: tuple[float, ...]
+    mean: tuple[float, ...]
+
+    def to_dict(self) -> dict[str, list[float]]:
+        return {"worst": list(self.worst), "mean": list(self.mean)}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> BarrierMinima:
+        return cls(tuple(d["worst"]), tuple(d["mean"]))
+
+
+@dataclass(frozen=True)
+class StepRates:
+    """Fractions of the E running periods (a trajectory runs until it violates or diverges) in which the
+    layer's `SafetyResult` flags held.
+
+    Attributes:
+        periods_running: E = Σ_{k,b} alive_kb.
+        recovery: some tower out of its domain (the recovery control).
+        infeasible: the hard QP had no solution (the elastic one).
+        certified: the returned u passed the layer's certificate.
+        off_lyapunov_domain: x off the Lyapunov function's domain.
+    """
+
+    periods_running: int
+    recovery: float
+    infeasible: float
+    certified: float
+    off_lyapunov_domain: float
+
+    def count(self, kind: str) -> int:
+        """The running periods of one kind, round(rate · E)."""
+        return round(getattr(self, kind) * self.periods_running)
+
+    def rates(self) -> dict[str, float]:
+        """kind → fraction, for recovery, infeasible, certified, off_lyapunov_domain."""
+        return {k: v for k, v in self.to_dict().items() if k != "periods_running"}
+
+    def to_dict(self) -> dict[str, Any]:
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> StepRates:
+        _check_keys("step_rates", d, {f.name for f in fields(cls)})
+        return cls(**d)
+
+
+@dataclass(frozen=True)
+class Safeguards:
+    """Running periods in which a safeguard of the QP changed the posed problem, or the returned u failed
+    the final check (`hdsc_torch.layer`, docs/theory.md §5). None: the controller does not report it.
+
+    Attributes:
+        slack_weight_capped: the slack weight δ was capped.
+        target_scaled: the target u_ref was moved toward the input box.
+        check_failed: the returned u failed the final check.
+        margin_capped: the noise margin was capped.
+    """
+
+    slack_weight_capped: int | None = None
+    target_scaled: int | None = None
+    check_failed: int | None = None
+    margin_capped: int | None = None
+
+    def to_dict(self) -> dict[str, int]:
+        return {f.name: getattr(self, f.name) for f in fields(self) if getattr(self, f.name) is not None}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> Safeguards:
+        _check_keys("safeguards", d, {f.name for f in fields(cls)})
+        return cls(**d)
+
+
+#: the optional keys of `ClosedLoopMetrics.to_dict`, written only where not None
+_OPTIONAL = (
+    "name",
+    "label",
+    "layer",
+    "violations_counted_against",
+    "min_h",
+    "goal_reached",
+    "at_goal_at_T",
+    "time_to_goal",
+    "final_distance",
+    "reached_and_safe",
+    "step_rates",
+    "safeguards",
+    "events",
+    "wall_seconds",
+    "episodes",
+)
+
+
+@dataclass(frozen=True, kw_only=True)
+class ClosedLoopMetrics:
+    """Safety and task figures of N closed-loop trajectories, side by side (`closed_loop_metrics`).
+
+    A safety claim is a statistic: every rate over trajectories comes with its Clopper–Pearson 95 %
+    interval (`Rate`), every count of periods with Garwood's (`EventCount`). Times are in seconds,
+    distances in the goal's coordinates (`Goal.distance`). Fields that a rollout cannot give (no goal, no
+    `SafetyResult` flags) are None; `to_dict` leaves them out.
+
+    Context, set by whoever ran the episodes (`dataclasses.replace` or `replace`):
+        name: the experiment (config stem).  label: a controller's label (compare suites).
+        layer: the layer file evaluated.  violations_counted_against: the barrier functions' configs
+        that measured the violations.  wall_seconds: the wall time of the rollouts and their
+        measurement, in s.  episodes: which held-out episodes, in words.
+
+    Figures:
+        trajectories: N.  periods: S, the control periods of the horizon.  dt: the control period Δt, s.
+        T: the horizon, s.  integrator: the scheme and its sub-steps per period.
+        violations: trajectories with some h_j ≤ 0 at a period end (then frozen).
+        bridge_corrected_violation_rate: the mean over trajectories of the Brownian-bridge probability
+            of a crossing of {h = 0} within a period (or at its end); None without the estimate.
+        diverged: trajectories whose state left the finite numbers (a count).
+        min_h: min over time of each h_j (with barrier functions).
+        goal_reached: trajectories inside the goal region at some period end (`Goal.reached`).
+        at_goal_at_T: inside it at the last period end and not violated (arrived and stayed).
+        time_to_goal: the first period end at which each reaching trajectory is inside it, s.
+        final_distance: the distance to the goal at T (`Goal.distance`).
+        reached_and_safe: goal reached and not violated.
+        control_effort: ∫‖u‖² dt = Σ_k ‖u_k‖² Δt per trajectory, in (units of u)² s.
+        step_rates: fractions of the running periods flagged (with `SafetyResult` flags).
+        safeguards: running periods where a QP safeguard bound (with the flags).
+        events: periods and entries of each event kind (with the flags; `Events`).
+    """
+
+    name: str | None = None
+    label: str | None = None
+    layer: str | None = None
+    violations_counted_against: tuple[dict[str, Any], ...] | None = None
+    trajectories: int
+    periods: int
+    dt: float
+    T: float
+    integrator: Integrator
+    violations: Rate
+    bridge_corrected_violation_rate: float | None
+    diverged: int
+    min_h: BarrierMinima | None = None
+    goal_reached: Rate | None = None
+    at_goal_at_T: Rate | None = None
+    time_to_goal: SampleStatistics | None = None
+    final_distance: SampleStatistics | None = None
+    reached_and_safe: Rate | None = None
+    control_effort: SampleStatistics
+    step_rates: StepRates | None = None
+    safeguards: Safeguards | None = None
+    events: Events | None = None
+    wall_seconds: float | None = None
+    episodes: str | None = None
+
+    def replace(self, **changes: Any) -> ClosedLoopMetrics:
+        """A copy with `changes` (`dataclasses.replace`), e.g. the context of a run."""
+        return replace(self, **changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        """The plain-data (JSON) form, in the order and with the keys that the result files hold."""
+        out: dict[str, Any] = {}
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if value is None and f.name in _OPTIONAL:
+                continue
+            if f.name == "violations_counted_against":
+                value = list(value)
+            elif f.name == "integrator":
+                value = {"method": value.method, "substeps": value.substeps}
+            elif hasattr(value, "to_dict"):
+                value = value.to_dict()
+            out[f.name] = value
+        return out
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> ClosedLoopMetrics:
+        """The inverse of `to_dict`: a record read back from metrics.json, fit_metrics.json ("before",
+        "after"), test_metrics.json or a compare suite's metrics.json ("controllers")."""
+        _check_keys("metrics", d, {f.name for f in fields(cls)})
+        n = d["trajectories"]
+        rates = ("violations", "goal_reached", "at_goal_at_T", "reached_and_safe")
+        stats = ("time_to_goal", "final_distance", "control_effort")
+        records = {"min_h": BarrierMinima, "step_rates": StepRates, "safeguards": Safeguards}
+        kwargs: dict[str, Any] = {}
+        for key, value in d.items():
+            if value is None:
+                kwargs[key] = None
+            elif key in rates:
+                kwargs[key] = Rate.from_dict(value, n)
+            elif key in stats:
+                kwargs[key] = SampleStatistics.from_dict(value)
+            elif key in records:
+                kwargs[key] = records[key].from_dict(value)
+            elif key == "events":
+                kwargs[key] = Events.from_dict(value, n)
+            elif key == "integrator":
+                from hdsc_torch.integrators import Integrator  # this module alone needs torch only
+
+                kwargs[key] = Integrator(value["method"], value["substeps"])
+            elif key == "violations_counted_against":
+                kwargs[key] = tuple(value)
+            else:
+                kwargs[key] = value
+        return cls(**kwargs)
+
+
+def _check_keys(what: str, d: dict[str, Any], known: set[str]) -> None:
+    unknown = sorted(set(d) - known)
+    if unknown:
+        raise ValueError(f"{what}: unknown keys {unknown}; known: {sorted(known)}")
+
+
+def closed_loop_metrics(rollout: Rollout, goal: Goal | None = None) -> ClosedLoopMetrics:
+    """Safety and task figures of a rollout, side by side (`ClosedLoopMetrics`; `to_dict()` is JSON-ready).
 
     Per trajectory (N of them): violation (some h_j ≤ 0 at a period end), divergence, the Brownian-bridge
     crossing probability, goal reached (at some period end, `Goal.reached`), at the goal at T (inside the
@@ -240,77 +682,67 @@ def closed_loop_metrics(rollout: Rollout, goal: Goal | None = None) -> dict[str,
     off_lyapunov_domain, level_below_zero), `event_statistics`: the periods spent in it and its entries
     (new excursions), each per running period and per episode with Garwood's exact Poisson 95 % interval,
     the trajectories with one at least (Clopper–Pearson) and the mean excursion length. `level_below_zero`
-    also has `by_barrier`: the periods and entries of each tower j (min_i ψ_i^j ≤ 0), a list of K.
+    also has `by_barrier`: the periods and entries of each tower j (min_i ψ_i^j ≤ 0), a tuple of K.
     """
     N = rollout.x.shape[1]
     if N < 1:
         raise ValueError("rollout must hold at least one trajectory, got 0")
-    violations = int(rollout.violated.sum())
-    metrics: dict[str, Any] = {
-        "trajectories": N,
-        "periods": int(rollout.u.shape[0]),
-        "dt": rollout.dt,
-        "T": float(rollout.t[-1]),
-        "integrator": {"method": rollout.integrator.method, "substeps": rollout.integrator.substeps},
-        "violations": rate(violations, N),
-        "bridge_corrected_violation_rate": (
-            None if rollout.bridge_probability is None else float(rollout.bridge_probability.mean())
-        ),
-        "diverged": int(rollout.diverged.sum()),
-    }
+    figures: dict[str, Any] = {}
     if rollout.h.shape[2]:
         min_h = rollout.h.min(dim=0).values  # (N, K)
-        metrics["min_h"] = {"worst": min_h.min(dim=0).values.tolist(), "mean": min_h.mean(dim=0).tolist()}
+        figures["min_h"] = BarrierMinima(
+            tuple(min_h.min(dim=0).values.tolist()), tuple(min_h.mean(dim=0).tolist())
+        )
     if goal is not None:
         reached = goal.reached(rollout.x)  # (S + 1, N)
         ever = reached.any(dim=0)
         first = torch.where(ever, reached.to(torch.int8).argmax(dim=0), -1)
-        times = rollout.t[first[ever]]
-        final = goal.distance(rollout.x[-1])
-        metrics["goal_reached"] = rate(int(ever.sum()), N)
+        figures["goal_reached"] = Rate.of(int(ever.sum()), N)
         # arrived and stayed: inside the goal region at the horizon T (a collided trajectory never counts)
-        metrics["at_goal_at_T"] = rate(int((reached[-1] & ~rollout.violated).sum()), N)
-        metrics["time_to_goal"] = _stats(times)
-        metrics["final_distance"] = _stats(final)
-        metrics["reached_and_safe"] = rate(int((ever & ~rollout.violated).sum()), N)
-    effort = (rollout.u**2).sum(dim=2).sum(dim=0) * rollout.dt  # (N,) ∫‖u‖² dt
-    metrics["control_effort"] = _stats(effort)
+        figures["at_goal_at_T"] = Rate.of(int((reached[-1] & ~rollout.violated).sum()), N)
+        figures["time_to_goal"] = SampleStatistics.of(rollout.t[first[ever]])
+        figures["final_distance"] = SampleStatistics.of(goal.distance(rollout.x[-1]))
+        figures["reached_and_safe"] = Rate.of(int((ever & ~rollout.violated).sum()), N)
     running = int(rollout.alive.sum())
     if rollout.flags and running:
         f = rollout.flags
-        metrics["step_rates"] = {
-            "periods_running": running,
-            "recovery": int(f["recovery"].sum()) / running,
-            "infeasible": int((~f["feasible"] & rollout.alive).sum()) / running,
-            "certified": int(f["certified"].sum()) / running,
-            "off_lyapunov_domain": int((~f["lyapunov_in_domain"] & rollout.alive).sum()) / running,
-        }
+        figures["step_rates"] = StepRates(
+            periods_running=running,
+            recovery=int(f["recovery"].sum()) / running,
+            infeasible=int((~f["feasible"] & rollout.alive).sum()) / running,
+            certified=int(f["certified"].sum()) / running,
+            off_lyapunov_domain=int((~f["lyapunov_in_domain"] & rollout.alive).sum()) / running,
+        )
         # where a safeguard of the QP changed the posed problem, or the returned u failed the final check
         # (`hdsc_torch.layer`, docs/theory.md §5): counts of running periods
-        metrics["safeguards"] = {
-            name: int(f[name].sum())
-            for name in ("slack_weight_capped", "target_scaled", "check_failed", "margin_capped")
-            if name in f
-        }
-        metrics["events"] = {name: event_statistics(e, running) for name, e in event_masks(rollout).items()}
-        if "level_below_zero" in metrics["events"]:
+        figures["safeguards"] = Safeguards(
+            **{
+                name: int(f[name].sum())
+                for name in ("slack_weight_capped", "target_scaled", "check_failed", "margin_capped")
+                if name in f
+            }
+        )
+        events = {name: event_statistics(e, running) for name, e in event_masks(rollout).items()}
+        if "level_below_zero" in events:
             below = rollout.alive[..., None] & ~(rollout.margin.detach() > 0)  # (S, N, K)
-            metrics["events"]["level_below_zero"]["by_barrier"] = [
-                {"periods": int(below[..., j].sum()), "entries": int(entries(below[..., j]).sum())}
+            by_barrier = tuple(
+                TowerEvents(int(below[..., j].sum()), int(entries(below[..., j]).sum()))
                 for j in range(below.shape[2])
-            ]
-    return metrics
-
-
-def _stats(values: torch.Tensor) -> dict[str, float | None]:
-    """mean, σ, min, median, max of a 1-D tensor (None where empty)."""
-    if values.numel() == 0:
-        return {"mean": None, "std": None, "min": None, "median": None, "max": None}
-    v = values.double()
-    return {
-        "mean": float(v.mean()),
-        "std": float(v.std()) if v.numel() > 1 else 0.0,
-        "min": float(v.min()),
-        "median": float(v.median()),
-        "max": float(v.max()),
-    }
+            )
+            events["level_below_zero"] = replace(events["level_below_zero"], by_barrier=by_barrier)
+        figures["events"] = Events(**events)
+    effort = (rollout.u**2).sum(dim=2).sum(dim=0) * rollout.dt  # (N,) ∫‖u‖² dt
+    return ClosedLoopMetrics(
+        trajectories=N,
+        periods=int(rollout.u.shape[0]),
+        dt=rollout.dt,
+        T=float(rollout.t[-1]),
+        integrator=rollout.integrator,
+        violations=Rate.of(int(rollout.violated.sum()), N),
+        bridge_corrected_violation_rate=(
+            None if rollout.bridge_probability is None else float(rollout.bridge_probability.mean())
+        ),
+        diverged=int(rollout.diverged.sum()),
+        control_effort=SampleStatistics.of(effort),
+        **figures,
+    )

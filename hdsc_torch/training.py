@@ -59,7 +59,7 @@ from hdsc_torch._config import ConfigError, check_count, check_option, check_pos
 from hdsc_torch._io import write_atomic, write_text_atomic
 from hdsc_torch.experiment import TEST_EPISODES, TRAINING_KEYS, VAL_EPISODES, Experiment, merge_rollouts
 from hdsc_torch.margin import NoiseMargin
-from hdsc_torch.metrics import closed_loop_metrics
+from hdsc_torch.metrics import ClosedLoopMetrics, closed_loop_metrics
 from hdsc_torch.reporting import before_after_table
 from hdsc_torch.sim import Backprop, Rollout
 
@@ -524,17 +524,16 @@ class SafetyLearner(pl.LightningModule):
 
     def on_test_epoch_end(self) -> None:
         metrics = closed_loop_metrics(merge_rollouts(self._test_rollouts), self.experiment.goal)
-        metrics["wall_seconds"] = time.perf_counter() - self._test_start
+        metrics = metrics.replace(wall_seconds=time.perf_counter() - self._test_start)
         self.test_metrics = metrics
         scalars = {
-            "test/violation_rate": metrics["violations"]["rate"],
-            "test/goal_reached_rate": metrics["goal_reached"]["rate"],
+            "test/violation_rate": metrics.violations.rate,
+            "test/goal_reached_rate": metrics.goal_reached.rate,
         }
-        for key, value in metrics.get("step_rates", {}).items():
-            if key != "periods_running":
-                scalars[f"test/{key}_rate"] = value
-        for key, ev in metrics.get("events", {}).items():  # new excursions per running period
-            scalars[f"test/{key}_entry_rate"] = ev["entries"]["per_period"]["rate"]
+        for key, value in (metrics.step_rates.rates() if metrics.step_rates else {}).items():
+            scalars[f"test/{key}_rate"] = value
+        for key, ev in metrics.events.items() if metrics.events else []:  # new excursions per running period
+            scalars[f"test/{key}_entry_rate"] = ev.entries.per_period.rate
         self.log_dict(scalars)
 
     # -- logging helpers ------------------------------------------------------------------------------
@@ -785,8 +784,8 @@ class LayerExport(pl.Callback):
             "layer": str(path),
             "weights": source,
             "noise_margin": None if margin is None else margin.config(),
-            "before": self.before,
-            "after": after,
+            "before": None if self.before is None else self.before.to_dict(),
+            "after": after.to_dict(),
             "gains": pl_module.gains(),
         }
         import json
@@ -804,7 +803,7 @@ class LayerExport(pl.Callback):
         print(before_after_table(self.before, after))
 
     @staticmethod
-    def _held_out(trainer: pl.Trainer, pl_module: SafetyLearner) -> dict[str, Any]:
+    def _held_out(trainer: pl.Trainer, pl_module: SafetyLearner) -> ClosedLoopMetrics:
         data = trainer.datamodule
         n = data.test_episodes if data is not None else 1000
         batch = data.eval_batch_size if data is not None else 250

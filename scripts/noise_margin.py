@@ -43,6 +43,7 @@ from hdsc_torch._config import load_config, set_dotted  # noqa: E402
 from hdsc_torch.experiment import TEST_EPISODES, Experiment  # noqa: E402
 from hdsc_torch.layer import load_safety_layer  # noqa: E402
 from hdsc_torch.margin import NoiseMargin  # noqa: E402
+from hdsc_torch.metrics import ClosedLoopMetrics  # noqa: E402
 
 
 def _experiment(args) -> Experiment:
@@ -58,23 +59,23 @@ def _phi(v: float) -> float:
     return 0.5 * math.erfc(-v / math.sqrt(2.0))
 
 
-def _row(label: str, m: dict, seconds: float) -> str:
-    n = m["trajectories"]
-    v, g, a = m["violations"], m["goal_reached"], m["at_goal_at_T"]
-    t = m["time_to_goal"]["mean"]
-    ev = m["events"]
-    E = m["step_rates"]["periods_running"]
+def _row(label: str, m: ClosedLoopMetrics, seconds: float) -> str:
+    n = m.trajectories
+    v, g, a = m.violations, m.goal_reached, m.at_goal_at_T
+    t = m.time_to_goal.mean
+    E = m.step_rates.periods_running
 
     def pe(kind: str) -> str:
-        return f"{ev[kind]['periods']['count']} / {ev[kind]['entries']['count']}"
+        ev = getattr(m.events, kind)
+        return f"{ev.periods.count} / {ev.entries.count}"
 
     return (
-        f"| {label} | {v['count']}/{n} (≤ {100 * v['ci95'][1]:.2f} %) | {g['count']}/{n} "
-        f"({100 * g['ci95'][0]:.1f}–{100 * g['ci95'][1]:.1f} %) | {a['count']}/{n} "
-        f"({100 * a['ci95'][0]:.1f}–{100 * a['ci95'][1]:.1f} %) | {'—' if t is None else f'{t:.2f} s'} | "
-        f"{m['final_distance']['mean']:.3f} | {min(m['min_h']['worst']):.4f} | {pe('infeasible')} | "
+        f"| {label} | {v.count}/{n} (≤ {100 * v.ci95_high:.2f} %) | {g.count}/{n} "
+        f"({100 * g.ci95_low:.1f}–{100 * g.ci95_high:.1f} %) | {a.count}/{n} "
+        f"({100 * a.ci95_low:.1f}–{100 * a.ci95_high:.1f} %) | {'—' if t is None else f'{t:.2f} s'} | "
+        f"{m.final_distance.mean:.3f} | {min(m.min_h.worst):.4f} | {pe('infeasible')} | "
         f"{pe('recovery')} | {pe('infeasible')} + {pe('recovery')} of {E} | "
-        f"{m['safeguards'].get('margin_capped', 0)} | {seconds:.0f} s |"
+        f"{m.safeguards.margin_capped or 0} | {seconds:.0f} s |"
     )
 
 
@@ -98,7 +99,7 @@ def sweep(args) -> None:
         _, m = exp.held_out(args.trajectories)
         seconds = time.perf_counter() - start
         print(_row("none" if margin is None else f"{margin.z:g}", m, seconds), flush=True)
-        out[z] = m
+        out[z] = m.to_dict()
     if args.json:
         Path(args.json).write_text(json.dumps(out, indent=1) + "\n")
 

@@ -186,9 +186,9 @@ def section(name: str, suite: Suite, metrics: dict, out: Path, stamp: str, extra
             "",
             stamp,
             "",
-            f"`{suite.path.relative_to(ROOT)}`: {first['trajectories']} trajectories per controller, "
-            f"{first['periods']} periods of {first['dt']} s ({first['integrator']['method']}, "
-            f"{first['integrator']['substeps']} sub-steps); {first['episodes']}, the same for every "
+            f"`{suite.path.relative_to(ROOT)}`: {first.trajectories} trajectories per controller, "
+            f"{first.periods} periods of {first.dt} s ({first.integrator.method}, "
+            f"{first.integrator.substeps} sub-steps); {first.episodes}, the same for every "
             "controller.",
             "",
             markdown_table(metrics),

@@ -67,7 +67,7 @@ def main() -> None:
         _, m = experiment.held_out(args.trajectories)
         rows.append((label, m, ""))
         print(
-            f"{label}: {m['violations']['count']} collisions, {m['goal_reached']['count']} reached",
+            f"{label}: {m.violations.count} collisions, {m.goal_reached.count} reached",
             file=sys.stderr,
         )
 
@@ -75,7 +75,7 @@ def main() -> None:
         m = row[1]
         if m is None:
             return (2, 0.0)
-        return (0 if m["violations"]["count"] == 0 else 1, -m["goal_reached"]["rate"])
+        return (0 if m.violations.count == 0 else 1, -m.goal_reached.rate)
 
     rows.sort(key=order)
     n = args.trajectories
@@ -89,13 +89,13 @@ def main() -> None:
         if m is None:
             print(f"| {label} | inadmissible: {note} | | | | | | |")
             continue
-        v, g = m["violations"], m["goal_reached"]
-        t = m["time_to_goal"]["mean"]
-        r = m.get("step_rates", {})
+        v, g = m.violations, m.goal_reached
+        t = m.time_to_goal.mean
+        r = m.step_rates.rates() if m.step_rates else {}
         print(
-            f"| {label} | {v['count']}/{n} ({100 * v['ci95'][1]:.1f} %) | {g['count']}/{n} "
-            f"({100 * g['ci95'][0]:.1f}–{100 * g['ci95'][1]:.1f} %) | {'—' if t is None else f'{t:.2f} s'} | "
-            f"{m['final_distance']['mean']:.2f} ± {m['final_distance']['std']:.2f} | "
+            f"| {label} | {v.count}/{n} ({100 * v.ci95_high:.1f} %) | {g.count}/{n} "
+            f"({100 * g.ci95_low:.1f}–{100 * g.ci95_high:.1f} %) | {'—' if t is None else f'{t:.2f} s'} | "
+            f"{m.final_distance.mean:.2f} ± {m.final_distance.std:.2f} | "
             f"{100 * r.get('recovery', 0):.2f} % | {100 * r.get('infeasible', 0):.2f} % | "
             f"{100 * r.get('off_lyapunov_domain', 0):.2f} % |"
         )

@@ -178,9 +178,9 @@ def test_safety_filter_config_has_no_collision_in_1000_paths():
     experiment = Experiment.from_config(config)
     assert config["data"]["test_episodes"] == 1000 and experiment.T == 8.0
     _, metrics = experiment.held_out(1000)
-    assert metrics["violations"]["count"] == 0 and metrics["violations"]["ci95"][1] < 0.004
-    assert metrics["goal_reached"]["rate"] >= 0.95
-    print(metrics["goal_reached"], metrics["step_rates"])
+    assert metrics.violations.count == 0 and metrics.violations.ci95_high < 0.004
+    assert metrics.goal_reached.rate >= 0.95
+    print(metrics.goal_reached, metrics.step_rates)
     # the nominal controller alone collides
     nominal = experiment.nominal
     alone = simulate(

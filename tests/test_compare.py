@@ -44,12 +44,12 @@ def test_a_tiny_comparison_is_deterministic_and_measures_every_controller_by_the
         assert torch.equal(rolls1[name].x, rolls2[name].x)
         assert torch.equal(rolls1[name].u, rolls2[name].u)
         assert rolls1[name].h.shape[2] == 3  # the CLF-only layer has no barrier, the base config has three
-    drop = lambda m: {k: v for k, v in m.items() if k != "wall_seconds"}  # noqa: E731
+    drop = lambda m: m.replace(wall_seconds=None)  # noqa: E731
     assert [drop(m) for m in metrics1.values()] == [drop(m) for m in metrics2.values()]
     # the same episodes for every controller: the same start, different controls
     assert torch.equal(rolls1["clf"].x[0], rolls1["hdscbf"].x[0])
     assert not torch.equal(rolls1["clf"].u, rolls1["hdscbf"].u)
-    assert metrics1["clf"]["label"] == "CLF only" and metrics1["hocbf"]["label"] == "hocbf"
+    assert metrics1["clf"].label == "CLF only" and metrics1["hocbf"].label == "hocbf"
 
 
 def test_the_command_writes_tables_figures_and_tensorboard(tmp_path, capsys):

@@ -102,8 +102,8 @@ def test_getting_started_runs(sandbox):
     assert report.count == 2000 and report.fraction > 0.99
     assert bool((ns["states"][:, 0] >= 0.7).all())  # 0 < h ≤ 0.3 m: within 30 cm of the wall
     # §4–5: two training steps moved a gain; the held-out figures are those of 16 trajectories
-    assert ns["before"]["trajectories"] == ns["after"]["trajectories"] == 16
-    assert ns["after"]["violations"]["count"] == 0
+    assert ns["before"].trajectories == ns["after"].trajectories == 16
+    assert ns["after"].violations.count == 0
     assert ns["learner"].gains()["lyapunov.d"] != 0.0
     # the figures the text quotes (a change of the numerics must update the tutorial)
     torch.testing.assert_close(

@@ -11,7 +11,16 @@ import torch
 
 from hdsc_torch.experiment import Experiment, load_config, summary
 from hdsc_torch.integrators import Integrator
-from hdsc_torch.metrics import closed_loop_metrics, entries, event_masks, poisson_interval
+from hdsc_torch.metrics import (
+    ClosedLoopMetrics,
+    Rate,
+    SampleStatistics,
+    TowerEvents,
+    closed_loop_metrics,
+    entries,
+    event_masks,
+    poisson_interval,
+)
 from hdsc_torch.reporting import before_after_table
 from hdsc_torch.sim import Rollout
 
@@ -82,30 +91,29 @@ def test_periods_and_entries_are_counted_exactly_and_nothing_after_a_freeze():
     metrics = closed_loop_metrics(roll)
     running = int(ALIVE.sum())
     assert running == 15
-    events = metrics["events"]
+    events = dict(metrics.events.items())
     assert set(events) == set(EXPECTED)
     for kind, (periods, new, trajectories) in EXPECTED.items():
         ev = events[kind]
-        assert ev["periods"]["count"] == periods, kind
-        assert ev["entries"]["count"] == new, kind
-        assert ev["trajectories"]["count"] == trajectories, kind
-        assert ev["mean_duration"] == pytest.approx(periods / new)
-        for name, k in (("periods", periods), ("entries", new)):
+        assert ev.periods.count == periods, kind
+        assert ev.entries.count == new, kind
+        assert ev.trajectories.count == trajectories, kind
+        assert ev.mean_duration == pytest.approx(periods / new)
+        for c, k in ((ev.periods, periods), (ev.entries, new)):
             lo, hi = poisson_interval(k)
-            c = ev[name]
-            assert c["per_period"]["rate"] == k / running
-            assert c["per_period"]["ci95"] == pytest.approx([lo / running, hi / running], rel=1e-14)
-            assert c["per_episode"]["rate"] == k / B
-            assert c["per_episode"]["ci95"] == pytest.approx([lo / B, hi / B], rel=1e-14)
-    # the existing keys are unchanged: step rates over the running periods
-    assert metrics["step_rates"]["periods_running"] == running
-    assert metrics["step_rates"]["infeasible"] == pytest.approx(5 / 15)
-    assert metrics["violations"]["count"] == 1
+            assert c.per_period.rate == k / running
+            assert c.per_period.ci95 == pytest.approx((lo / running, hi / running), rel=1e-14)
+            assert c.per_episode.rate == k / B
+            assert c.per_episode.ci95 == pytest.approx((lo / B, hi / B), rel=1e-14)
+    # the existing figures are unchanged: step rates over the running periods
+    assert metrics.step_rates.periods_running == running
+    assert metrics.step_rates.infeasible == pytest.approx(5 / 15)
+    assert metrics.violations.count == 1
     # the barrier levels, tower by tower (trajectory 1's levels after its freeze do not count)
-    assert events["level_below_zero"]["by_barrier"] == [
-        {"periods": 2, "entries": 2},  # traj 0 period 1, traj 1 period 2
-        {"periods": 3, "entries": 2},  # traj 0 periods 0–1, traj 2 period 5 (not a number)
-    ]
+    assert metrics.events.level_below_zero.by_barrier == (
+        TowerEvents(periods=2, entries=2),  # traj 0 period 1, traj 1 period 2
+        TowerEvents(periods=3, entries=2),  # traj 0 periods 0–1, traj 2 period 5 (not a number)
+    )
 
 
 def test_entries_start_an_excursion_and_the_first_period_counts():
@@ -118,7 +126,8 @@ def test_no_safety_flags_no_events():
     roll = hand_rollout()
     roll.flags, roll.margin = {}, None
     assert event_masks(roll) == {}
-    assert "events" not in closed_loop_metrics(roll)
+    metrics = closed_loop_metrics(roll)
+    assert metrics.events is None and "events" not in metrics.to_dict()
 
 
 @pytest.mark.parametrize("k", [0, 1, 5, 100, 10_000])
@@ -160,7 +169,8 @@ def test_the_interval_needs_no_scipy():
         "import importlib.util, sys\n"
         "sys.modules['scipy'] = None\n"
         f"spec = importlib.util.spec_from_file_location('evaluation', {evaluation.__file__!r})\n"
-        "module = importlib.util.module_from_spec(spec); spec.loader.exec_module(module)\n"
+        "module = importlib.util.module_from_spec(spec); sys.modules[spec.name] = module\n"  # its dataclasses
+        "spec.loader.exec_module(module)\n"
         "assert 'scipy.stats' not in sys.modules\n"
         "print(repr(module.poisson_interval(0)[1]))"
     )
@@ -168,18 +178,15 @@ def test_the_interval_needs_no_scipy():
     assert float(out.stdout) == pytest.approx(-math.log(0.025), rel=1e-13)
 
 
-def _with_task_figures(metrics: dict) -> dict:
-    """The task keys `before_after_table` reads, for a rollout made without a goal."""
-    n = metrics["trajectories"]
-    empty = {"count": 0, "rate": 0.0, "ci95": [0.0, 0.9]}
-    return {
-        **metrics,
-        "goal_reached": empty,
-        "at_goal_at_T": empty,
-        "time_to_goal": {"mean": None},
-        "final_distance": {"mean": 1.0, "std": 0.0},
-        "trajectories": n,
-    }
+def _with_task_figures(metrics: ClosedLoopMetrics) -> ClosedLoopMetrics:
+    """The task figures `before_after_table` reads, for a rollout made without a goal."""
+    empty = Rate(count=0, trials=metrics.trajectories, ci95_low=0.0, ci95_high=0.9)
+    return metrics.replace(
+        goal_reached=empty,
+        at_goal_at_T=empty,
+        time_to_goal=SampleStatistics(None, None, None, None, None),
+        final_distance=SampleStatistics(1.0, 0.0, 1.0, 1.0, 1.0),
+    )
 
 
 def test_summary_and_before_after_show_periods_and_entries():
@@ -227,24 +234,22 @@ def test_a_closed_loop_counts_events_as_a_plain_loop_does():
                 periods += now
                 new += now and not previous
                 previous = now
-        ev = metrics["events"][kind]
-        assert (ev["periods"]["count"], ev["entries"]["count"]) == (periods, new), kind
-        assert ev["entries"]["count"] <= ev["periods"]["count"]
-        step = metrics["step_rates"].get(kind)
+        ev = getattr(metrics.events, kind)
+        assert (ev.periods.count, ev.entries.count) == (periods, new), kind
+        assert ev.entries.count <= ev.periods.count
+        step = metrics.step_rates.rates().get(kind)
         if step is not None:
-            assert ev["periods"]["per_period"]["rate"] == pytest.approx(step, rel=1e-15)
-    assert metrics["events"]["infeasible"]["periods"]["count"] > 0  # the test is exercised
-    assert metrics["events"]["recovery"]["entries"]["count"] > 0
+            assert ev.periods.per_period.rate == pytest.approx(step, rel=1e-15)
+    assert metrics.events.infeasible.periods.count > 0  # the test is exercised
+    assert metrics.events.recovery.entries.count > 0
     assert "entries" in summary(metrics)
-    inf, n = metrics["events"]["infeasible"], metrics["step_rates"]["periods_running"]
-    assert f"| {inf['periods']['count']} / {inf['entries']['count']} of {n} (" in before_after_table(
-        None, metrics
-    )
+    inf, n = metrics.events.infeasible, metrics.step_rates.periods_running
+    assert f"| {inf.periods.count} / {inf.entries.count} of {n} (" in before_after_table(None, metrics)
 
 
 def test_the_qp_safeguards_are_counted_and_printed():
     """The periods where a safeguard of the QP bound (`slack_weight_capped`, `target_scaled`) or the final
-    check failed are counted in `metrics["safeguards"]` and printed by `summary`; a huge u_ref moves the
+    check failed are counted in `metrics.safeguards` and printed by `summary`; a huge u_ref moves the
     target in every running period."""
     import yaml
 
@@ -257,7 +262,7 @@ def test_the_qp_safeguards_are_counted_and_printed():
     huge = torch.tensor([1e12, -1e12], dtype=torch.float64)
     roll = simulate(layer.system, lambda x: layer.solve(x, huge.expand(x.shape[0], 2)), x0, 0.05, 0.01, [])
     metrics = closed_loop_metrics(roll)
-    running = metrics["step_rates"]["periods_running"]
-    assert metrics["safeguards"]["target_scaled"] == running == 15
-    assert metrics["safeguards"]["check_failed"] == 0
+    running = metrics.step_rates.periods_running
+    assert metrics.safeguards.target_scaled == running == 15
+    assert metrics.safeguards.check_failed == 0
     assert f"target moved toward the box in {running}" in summary(metrics)

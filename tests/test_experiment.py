@@ -29,9 +29,9 @@ def test_evaluate_cli_writes_metrics_layer_figure_and_events(tmp_path, capsys):
             "model.layer.lyapunov.d=-1.5",
         ]
     )
-    assert metrics["trajectories"] == 6 and metrics["periods"] == 100
+    assert metrics.trajectories == 6 and metrics.periods == 100
     saved = json.loads((tmp_path / "metrics.json").read_text())
-    assert saved["violations"] == metrics["violations"] and saved["goal_reached"] == metrics["goal_reached"]
+    assert saved == metrics.to_dict()
     layer = load_safety_layer(tmp_path / "safety_layer.pt")
     assert float(layer.lyapunov.d) == -1.5  # the --set override reached the layer
     assert (tmp_path / "trajectories.png").stat().st_size > 10_000
@@ -51,7 +51,7 @@ def test_evaluate_cli_writes_metrics_layer_figure_and_events(tmp_path, capsys):
             str(tmp_path / "safety_layer.pt"),
         ]
     )
-    assert again["final_distance"] == metrics["final_distance"]  # a saved layer evaluates the same
+    assert again.final_distance == metrics.final_distance  # a saved layer evaluates the same
 
 
 @pytest.mark.parametrize("path", sorted(CONFIGS.glob("*.yaml")), ids=lambda p: p.stem)
@@ -154,7 +154,7 @@ def test_evaluate_a_layer_file_counts_violations_against_the_config_s_barriers(t
     SafetyLayer.from_config(config["model"]["layer"]).save(tmp_path / "A.pt")
     common = ["--layer", str(tmp_path / "A.pt"), "--trajectories", "20"]
     own = evaluate(["--config", str(CONFIGS / "smoke.yaml"), *common, "--output", str(tmp_path / "a")])
-    assert own["violations"]["count"] == 0
+    assert own.violations.count == 0
     world = copy.deepcopy(config)
     extra = copy.deepcopy(world["model"]["layer"]["barriers"][0])
     extra["function"]["kwargs"].update(center=[-0.15, 0.6], radius=0.1)  # on the path at t ≈ 0.5 s
@@ -162,6 +162,6 @@ def test_evaluate_a_layer_file_counts_violations_against_the_config_s_barriers(t
     (tmp_path / "B.yaml").write_text(yaml.safe_dump(world))
     with pytest.warns(UserWarning, match="violations are counted against the config's barriers"):
         metrics = evaluate(["--config", str(tmp_path / "B.yaml"), *common, "--output", str(tmp_path / "b")])
-    assert metrics["violations"]["count"] == 20
-    assert len(metrics["violations_counted_against"]) == 4
-    assert metrics["violations_counted_against"][-1]["kwargs"]["center"] == [-0.15, 0.6]
+    assert metrics.violations.count == 20
+    assert len(metrics.violations_counted_against) == 4
+    assert metrics.violations_counted_against[-1]["kwargs"]["center"] == [-0.15, 0.6]

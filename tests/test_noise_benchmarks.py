@@ -139,7 +139,7 @@ def test_zero_noise_closed_loop_matches_solve_ivp(bench, kind):
         y = sol.y[:, -1]
         worst = max(worst, float(np.abs(y - x[k + 1]).max()))
     assert worst < 1e-9, worst
-    assert metrics["violations"]["count"] == 0
+    assert metrics.violations.count == 0
     assert float(roll.h.min()) > 0
     # the controls are not trivially constant: the loop brakes behind the lead
     assert u.min() < -100.0 and u.max() - u.min() > 500.0
@@ -157,5 +157,5 @@ def test_compare_batch_changes_nothing_but_the_wall_time():
     for rolls, metrics, _ in runs[1:]:
         for name, roll in rolls.items():
             assert torch.equal(roll.x, runs[0][0][name].x) and torch.equal(roll.u, runs[0][0][name].u)
-            assert metrics[name]["violations"] == runs[0][1][name]["violations"]
+            assert metrics[name].violations == runs[0][1][name].violations
     assert runs[0][0]["hdscbf_s0p5"].x[-1, :, 0].unique().numel() == 4  # four different noise paths

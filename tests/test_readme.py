@@ -17,4 +17,4 @@ def test_readme_python_blocks_run(tmp_path, monkeypatch):
     u = model(namespace["x"])
     assert u.shape == (1, 2)
     assert namespace["res"].feasible.shape == (1,)
-    assert namespace["roll"].x.shape == (51, 8, 4) and namespace["metrics"]["trajectories"] == 8
+    assert namespace["roll"].x.shape == (51, 8, 4) and namespace["metrics"].trajectories == 8

@@ -115,6 +115,6 @@ def test_at_the_goal_at_T_counts_who_arrived_and_stayed():
     roll = simulate(system, ticking, torch.zeros(3, 1, dtype=D), 2.0, 0.1)
     m = closed_loop_metrics(roll, Goal(target=(1.0,), dims=(0,), tolerance=0.2))
     assert roll.x[-1, :, 0].tolist() == pytest.approx([1.0, 2.0, 0.5])
-    assert m["goal_reached"]["count"] == 2
-    assert m["at_goal_at_T"]["count"] == 1
-    assert m["at_goal_at_T"]["ci95"][0] <= 1 / 3 <= m["at_goal_at_T"]["ci95"][1]
+    assert m.goal_reached.count == 2
+    assert m.at_goal_at_T.count == 1
+    assert m.at_goal_at_T.ci95_low <= 1 / 3 <= m.at_goal_at_T.ci95_high
