@@ -110,8 +110,8 @@ def test_getting_started_runs(sandbox):
         res.u[:, 0], torch.tensor([1.2002, -0.849, -5.0], dtype=res.u.dtype), atol=1e-4, rtol=0
     )
     assert report.feasible_count == 1998 and ns["scan"].holding == (3.0,)
-    assert round(ns["before"]["final_distance"]["mean"], 3) == 0.230
-    assert round(ns["after"]["final_distance"]["mean"], 3) == 0.188
+    assert round(ns["before"].final_distance.mean, 3) == 0.230
+    assert round(ns["after"].final_distance.mean, 3) == 0.188
     assert abs(ns["learner"].gains()["lyapunov.d"] + 0.1000) < 1e-4
     # §6: the reloaded layer is the trained one (same configuration, same tensors)
     assert ns["loaded"].config() == ns["learner"].layer.config()
