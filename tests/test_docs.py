@@ -102,16 +102,16 @@ def test_getting_started_runs(sandbox):
     assert report.count == 2000 and report.fraction > 0.99
     assert bool((ns["states"][:, 0] >= 0.7).all())  # 0 < h ≤ 0.3 m: within 30 cm of the wall
     # §4–5: two training steps moved a gain; the held-out figures are those of 16 trajectories
-    assert ns["before"]["trajectories"] == ns["after"]["trajectories"] == 16
-    assert ns["after"]["violations"]["count"] == 0
+    assert ns["before"].trajectories == ns["after"].trajectories == 16
+    assert ns["after"].violations.count == 0
     assert ns["learner"].gains()["lyapunov.d"] != 0.0
     # the figures the text quotes (a change of the numerics must update the tutorial)
     torch.testing.assert_close(
         res.u[:, 0], torch.tensor([1.2002, -0.849, -5.0], dtype=res.u.dtype), atol=1e-4, rtol=0
     )
     assert report.feasible_count == 1998 and ns["scan"].holding == (3.0,)
-    assert round(ns["before"]["final_distance"]["mean"], 3) == 0.230
-    assert round(ns["after"]["final_distance"]["mean"], 3) == 0.188
+    assert round(ns["before"].final_distance.mean, 3) == 0.230
+    assert round(ns["after"].final_distance.mean, 3) == 0.188
     assert abs(ns["learner"].gains()["lyapunov.d"] + 0.1000) < 1e-4
     # §6: the reloaded layer is the trained one (same configuration, same tensors)
     assert ns["loaded"].config() == ns["learner"].layer.config()
