@@ -271,7 +271,7 @@ def test_huge_lyapunov_row_near_the_edge_of_its_domain_is_solved():
     """
     from hdsc_torch.experiment import load_config
 
-    config = load_config(Path(__file__).parent.parent / "configs" / "car_three_obstacles.yaml")["model"][
+    config = load_config(Path(__file__).parent.parent / "configs" / "car_three_obstacles_paper.yaml")["model"][
         "layer"
     ]
     for tower in config["barriers"]:

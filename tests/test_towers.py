@@ -163,24 +163,32 @@ def test_lyapunov_r1_is_margin_minus_generator(engine):
 
 
 @ENGINES
-def test_backstepping_lyapunov_r1_matches_sympy(engine):
-    """V_0 = ½‖e‖² + ½k‖f_I + λe‖² on the car (f_I = v (sin θ, cos θ)): the r_l = 1 row against sympy, with
-    the drift read from the tower's system (`StateFunction.bind`) and the Itô term of Σ = σG."""
+@pytest.mark.parametrize("max_speed", [None, 2.0])
+def test_backstepping_lyapunov_r1_matches_sympy(engine, max_speed):
+    """V_0 = ½‖e‖² + ½k‖f_I − v_d(e)‖² on the car (f_I = v (sin θ, cos θ)), v_d = −λe, or speed-bounded
+    −λe/√(1 + ‖λe‖²/s²): the r_l = 1 row against sympy, with the drift read from the tower's system
+    (`StateFunction.bind`) and the Itô term of Σ = σG."""
     car = Unicycle(sigma=0.1)
-    V0 = BacksteppingLyapunov(goal=[4.0, 4.0], dims=[0, 1], gain=0.7, weight=1.3)
+    V0 = BacksteppingLyapunov(goal=[4.0, 4.0], dims=[0, 1], gain=0.7, weight=1.3, max_speed=max_speed)
     tower = LyapunovTower(car, V0, 1, d=0.02, decay=1.5, engine=engine)
     x = car_states(8)
     c, e = tower.constraint(x)
 
     xs, f, G, S = sympy_car(0.1)
+    lam, k = sp.Rational(7, 10), sp.Rational(13, 10)
     ex, ey = xs[0] - 4, xs[1] - 4
-    V = (ex**2 + ey**2) / 2 + sp.Rational(13, 20) * (
-        (f[0] + sp.Rational(7, 10) * ex) ** 2 + (f[1] + sp.Rational(7, 10) * ey) ** 2
-    )
+    scale = 1 if max_speed is None else sp.sqrt(1 + lam**2 * (ex**2 + ey**2) / sp.Integer(2) ** 2)
+    vx, vy = -lam * ex / scale, -lam * ey / scale
+    V = (ex**2 + ey**2) / 2 + k / 2 * ((f[0] - vx) ** 2 + (f[1] - vy) ** 2)
     _, sc, se = lyapunov_rows(V, xs, f, G, S, sp.Rational(1, 50), [], [], decay=sp.Rational(3, 2))
     _, ref_c, ref_e = evaluate_sympy(xs, [], sc, se, x)
     assert_rows_close(c.detach(), ref_c)
     assert_rows_close(e.detach(), ref_e)
+    if max_speed is not None:  # ‖v_d‖ < s everywhere, and v_d → −λe at the goal
+        errors = torch.tensor([[1e-6, -2e-6], [3.0, 4.0], [300.0, -400.0]], dtype=D)
+        v_d = V0.virtual_control(errors)
+        assert (v_d.norm(dim=1) < max_speed).all()
+        torch.testing.assert_close(v_d[0], -0.7 * errors[0], rtol=1e-10, atol=0)
     # V_0 = 0 exactly at rest at the goal, > 0 elsewhere (moving at the goal, or at rest off it)
     rest = torch.tensor([[4.0, 4.0, 0.3, 0.0], [4.0, 4.0, 0.3, 0.5], [3.9, 4.0, 0.3, 0.0]], dtype=D)
     values = V0(rest)
