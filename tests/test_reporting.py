@@ -26,10 +26,11 @@ def _metrics(d: dict) -> ClosedLoopMetrics:
 
 
 def _suite() -> dict:
-    """Old-format controllers (docs/results/car_three_obstacles), a fit's held-out figures with events and
-    safeguards, one with a capped noise margin, and one without the layer's flags."""
+    """Old-format controllers (a copy of docs/results/car_three_obstacles/metrics.json of 2026-12-17), a
+    fit's held-out figures with events and safeguards, one with a capped noise margin, and one without the
+    layer's flags."""
     fit = json.loads((DATA / "fit_metrics.json").read_text())
-    old = json.loads((RESULTS / "car_three_obstacles" / "metrics.json").read_text())["controllers"]
+    old = json.loads((DATA / "car_suite_metrics.json").read_text())["controllers"]
     after = fit["after"]
     margin = copy.deepcopy(after)
     margin["safeguards"]["margin_capped"] = 7
