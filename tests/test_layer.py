@@ -271,9 +271,8 @@ def test_huge_lyapunov_row_near_the_edge_of_its_domain_is_solved():
     """
     from hdsc_torch.experiment import load_config
 
-    config = load_config(Path(__file__).parent.parent / "configs" / "car_three_obstacles_paper.yaml")["model"][
-        "layer"
-    ]
+    paper = Path(__file__).parent.parent / "configs" / "car_three_obstacles_paper.yaml"
+    config = load_config(paper)["model"]["layer"]
     for tower in config["barriers"]:
         tower.update(gamma=[10.0, 10.0], alpha=[4.0, 4.0])
     config["lyapunov"].update(upsilon=[1.0], beta=[1.0], d=0.0, decay=0.0)
