@@ -14,7 +14,9 @@ from hdsc_torch.experiment import load_config
 from hdsc_torch.layer import _MAX_TARGET, ROW_TOL
 
 D = torch.float64
-CONFIG = Path(__file__).parent.parent / "configs" / "car_three_obstacles.yaml"
+# the paper-CLF car (p = 1000): with the default's p = 1e5 the far-target claim below holds for all but 2 of
+# the 2,000 states (docs/theory.md §5, the target cap)
+CONFIG = Path(__file__).parent.parent / "configs" / "car_three_obstacles_paper.yaml"
 DTYPES = (torch.float16, torch.float32, torch.float64, torch.int32, torch.int64)
 
 

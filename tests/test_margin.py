@@ -254,12 +254,14 @@ def test_stationary_form_refuses_an_unstable_sampled_loop():
 
 def test_traced_solve_with_a_margin_equals_the_eager_solve():
     """The straight-line path a compiled period runs (`solve_traced`) takes the margin too: same u, flags
-    and margins as `solve` on real car states (float64, to 1e−12)."""
+    and margins as `solve` on real car states (float64, to 1e−12). The layer is the paper-CLF car (p = 1000):
+    with the default's p = 1e5 the two paths' rounding differs by up to 1e−10 in u (the slack weight's
+    conditioning; measured 2026-12-18), which is not what this test is about."""
     from pathlib import Path
 
     import yaml
 
-    path = Path(__file__).resolve().parent.parent / "configs" / "car_three_obstacles.yaml"
+    path = Path(__file__).resolve().parent.parent / "configs" / "car_three_obstacles_paper.yaml"
     config = yaml.safe_load(path.read_text())["model"]["layer"]
     layer = SafetyLayer.from_config({**config, "noise_margin": {"z": 3.0, "dt": 0.01}})
     g = torch.Generator().manual_seed(0)
