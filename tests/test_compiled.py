@@ -79,8 +79,8 @@ def _agree(m: SafetyLearner, ids: torch.Tensor, periods: int, inference: bool) -
 def test_car_three_obstacles_compiled_equals_eager():
     """The paper-CLF car. The default car (the backstepping CLF, p = 1e5) is a closed loop whose control is
     far more sensitive to its state: a 1-ulp change of x0 moves its eager rollout over these 30 periods by
-    7.3e−14 (2.0e−16 here), and compiled and eager then differ by 4.1e−12 (measured 2026-12-18), which is
-    that loop's rounding floor, not a difference between the two programs."""
+    7.3e−14 (2.0e−16 here), and compiled and eager, which round differently at every operation of every
+    period, differ there by 4.1e−12 (measured 2026-12-18): 1e−12 is then not a test of the programs."""
     m = _learner("car_three_obstacles_paper", T=0.3)
     _agree(m, torch.arange(8), 30, inference=True)
 
