@@ -1,6 +1,12 @@
 """Benchmark of the batched QP backends, measured side by side in one run (float64, CPU).
 
     python benchmarks/qp.py [--threads N] [--no-compile] [--rounds R]
+    python benchmarks/qp.py --sweep [--threads N] [--rounds R]
+
+`--sweep` instead times random safety-shaped instances (`qp.testing.safety_qp`: m controls, so n = m + 1
+variables with the slack, n_b barrier rows, one Lyapunov row and 2m box rows) over n = 2 … 4 and 4 … 12 rows
+at batch 1024, forward + backward, the exact backend (eager) against qpth (the backend, default settings),
+side by side, and prints each ratio, their geometric mean and the smallest.
 
 For each problem size and batch it prints the median time per call of
 
@@ -65,6 +71,14 @@ def measure(
 
 
 def problem(kind: str, B: int) -> tuple[torch.Tensor, ...]:
+    if kind.startswith("safety "):  # "safety m=M nb=K"
+        m, nb = (int(part.split("=")[1]) for part in kind.split()[1:])
+        # the first B instances quadprog solves: with m = 1 two rows through one point are degenerate
+        Q, q, G, h = safety_qp(2 * B, nb, m=m, seed=10 * m + nb)
+        keep = torch.from_numpy(quadprog_reference(Q, q, G, h)[2]).nonzero().squeeze(1)[:B]
+        if keep.numel() < B:
+            raise RuntimeError(f"{kind}: only {keep.numel()} of {2 * B} instances are solvable by quadprog")
+        return Q[keep], q[keep], G[keep], h[keep]
     if kind == "n=3, 6 rows":
         return safety_qp(B, 1, seed=1)  # 1 barrier row, 1 Lyapunov row, 4 box rows
     return generic_qp(B, 5, 12, seed=2)
@@ -131,17 +145,48 @@ def threshold_table(rounds: int) -> None:
     print(f"ENUMERATION_MAX_SETS = {ENUMERATION_MAX_SETS} (auto enumerates at most this many candidate sets)")
 
 
+#: (m, n_b) of the sweep: n = m + 1 = 2 … 4 variables, k = n_b + 1 + 2m = 4 … 12 rows
+SWEEP = [(1, 1), (1, 5), (1, 9), (2, 1), (2, 3), (2, 5), (2, 7), (3, 1), (3, 3), (3, 5)]
+
+
+def sweep(rounds: int) -> None:
+    """Exact (eager) against qpth on random safety-shaped instances across the issue's sizes."""
+    print(f"\nRandom safety-shaped instances, B = 1024, forward + backward ({rounds} rounds):")
+    header = (
+        f"{'n':>3} {'rows':>5} {'exact ms':>9} {'qpth ms':>9} {'qpth/exact':>11}"
+        f" {'exact err':>10} {'qpth err':>10}"
+    )
+    print(header)
+    print("-" * len(header))
+    ratios = []
+    for m, nb in SWEEP:
+        rows = bench_problem(f"safety m={m} nb={nb}", 1024, rounds, compile_=False)
+        exact = next(r for r in rows if r[2] == "exact")
+        qpth = next(r for r in rows if r[2] == "qpth")
+        ratios.append(qpth[4] / exact[4])
+        print(
+            f"{m + 1:>3} {nb + 1 + 2 * m:>5} {exact[4] * 1e3:>9.2f} {qpth[4] * 1e3:>9.2f} {ratios[-1]:>11.1f}"
+            f" {exact[5]:>10.1e} {qpth[5]:>10.1e}"
+        )
+    geo = float(np.exp(np.mean(np.log(ratios))))
+    print(f"qpth / exact: geometric mean {geo:.1f}, smallest {min(ratios):.1f}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--threads", type=int, default=1, help="torch.set_num_threads (default 1, see above)")
     ap.add_argument("--no-compile", action="store_true", help="skip the torch.compile variant")
     ap.add_argument("--rounds", type=int, default=9, help="interleaved timing rounds (median reported)")
+    ap.add_argument("--sweep", action="store_true", help="random safety-shaped instances, n = 2-4, 4-12 rows")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     print(
         f"torch {torch.__version__}, float64, CPU, {torch.get_num_threads()} thread(s), "
         f"median of {args.rounds} interleaved rounds"
     )
+    if args.sweep:
+        sweep(args.rounds)
+        return
     rows = []
     for kind, B in [("n=3, 6 rows", 32), ("n=3, 6 rows", 1024), ("n=5, 12 rows", 32), ("n=5, 12 rows", 1024)]:
         rows += bench_problem(kind, B, args.rounds, not args.no_compile)
