@@ -530,26 +530,6 @@ class Safeguards:
         return cls(**d)
 
 
-#: the optional keys of `ClosedLoopMetrics.to_dict`, written only where not None
-_OPTIONAL = (
-    "name",
-    "label",
-    "layer",
-    "violations_counted_against",
-    "min_h",
-    "goal_reached",
-    "at_goal_at_T",
-    "time_to_goal",
-    "final_distance",
-    "reached_and_safe",
-    "step_rates",
-    "safeguards",
-    "events",
-    "wall_seconds",
-    "episodes",
-)
-
-
 @dataclass(frozen=True, kw_only=True)
 class ClosedLoopMetrics:
     """Safety and task figures of N closed-loop trajectories, side by side (`closed_loop_metrics`).
@@ -618,7 +598,7 @@ class ClosedLoopMetrics:
         out: dict[str, Any] = {}
         for f in fields(self):
             value = getattr(self, f.name)
-            if value is None and f.name in _OPTIONAL:
+            if value is None and f.default is None:  # an optional field (default None) is left out
                 continue
             if f.name == "violations_counted_against":
                 value = list(value)
