@@ -13,6 +13,7 @@ from hdsc_torch import BarrierTower, LyapunovTower
 from hdsc_torch.classk import Cubic, Linear
 from hdsc_torch.functions import BacksteppingLyapunov
 from hdsc_torch.systems import ChainOfIntegrators, ElasticTwoLink, Unicycle
+from hdsc_torch.systems.base import ControlAffineSDE
 
 D = torch.float64
 # Both engines are checked against the independent derivations; the fast one is also checked against the
@@ -204,6 +205,48 @@ def test_backstepping_lyapunov_needs_a_system_and_valid_gains():
             BacksteppingLyapunov(goal=[4.0, 4.0], gain=bad)
         with pytest.raises(ValueError, match="weight"):
             BacksteppingLyapunov(goal=[4.0, 4.0], weight=bad)
+        with pytest.raises(ValueError, match="max_speed"):
+            BacksteppingLyapunov(goal=[4.0, 4.0], max_speed=bad)
+    with pytest.raises(ValueError, match="goal"):
+        BacksteppingLyapunov(goal=[4.0, 4.0, 1.0], dims=[0, 1])
+
+
+class _Cart(ControlAffineSDE):
+    """A user's cart outside the package, in SI units: x = [position (m), velocity (m/s)], u = force (N),
+    ẍ = F/m with m = 1650 kg, and σ dW on the velocity."""
+
+    state_dim, control_dim, noise_dim = 2, 1, 1
+
+    def __init__(self, *, m: float = 1650.0, sigma: float = 0.3):
+        super().__init__()
+        self.m, self.sigma = float(m), float(sigma)
+
+    def f(self, x):
+        return torch.stack([x[:, 1], torch.zeros_like(x[:, 1])], dim=1)
+
+    def G(self, x):
+        return torch.stack([torch.zeros_like(x[:, :1]), torch.ones_like(x[:, :1]) / self.m], dim=1)
+
+    def diffusion(self, x):
+        return torch.stack([torch.zeros_like(x[:, :1]), torch.full_like(x[:, :1], self.sigma)], dim=1)
+
+
+@ENGINES
+def test_backstepping_lyapunov_on_a_users_cart_in_newtons_is_the_closed_form(engine):
+    """e = p − g, V_0 = ½e² + ½k(v + λe)²: 𝓛_u V_0 = e v + k(v + λe)(F/m + λv) + ½kσ², so the r_l = 1 row is
+    c = d − e v − k(v + λe)λv − ½kσ² − c_V V_0 and e_u = −k(v + λe)/m."""
+    cart = _Cart()
+    k, lam, d, decay = 2.0, 0.5, 0.3, 1.5
+    V0 = BacksteppingLyapunov(goal=[100.0], dims=[0], gain=lam, weight=k)
+    tower = LyapunovTower(cart, V0, 1, d=d, decay=decay, engine=engine)
+    x = torch.tensor([[0.0, 13.9], [95.0, -2.0], [100.0, 0.0], [130.0, 4.0]], dtype=D)
+    c, e_u = tower.constraint(x)
+    err, v = x[:, 0] - 100.0, x[:, 1]
+    s = v + lam * err
+    V = 0.5 * err**2 + 0.5 * k * s**2
+    expected = d - err * v - k * s * lam * v - 0.5 * k * 0.3**2 - decay * V
+    torch.testing.assert_close(c, expected, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(e_u, (-k * s / 1650.0)[:, None], rtol=1e-12, atol=0)
 
 
 @ENGINES
