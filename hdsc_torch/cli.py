@@ -55,6 +55,7 @@ from hdsc_torch.training import (
     LastCheckpoint,
     LayerExport,
     SafetyLearner,
+    check_lr_schedule,
 )
 
 SUBCOMMANDS = ("fit", "validate", "test", "predict")
@@ -131,6 +132,8 @@ class SafetyCLI(LightningCLI):
             config.checkpoint.dirpath = str(Path(root) / "checkpoints")
         if not self.subcommand:
             return
+        if self.subcommand == "fit":  # before the held-out evaluation that precedes the first step
+            check_lr_schedule(config.model.get("lr_schedule", "constant"), config.trainer.max_steps)
         last = Path(config.checkpoint.dirpath) / "last.ckpt"
         if config.ckpt_path == "last_or_none":
             config.ckpt_path = "last" if last.is_file() else None

@@ -71,6 +71,8 @@ TRAINING_KEYS = frozenset(
         "barrier_margin",
         "lr",
         "policy_lr",
+        "lr_schedule",
+        "lr_final",
         "grad_clip",
         "checkpoint_every",
         "truncate_every",

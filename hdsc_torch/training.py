@@ -115,6 +115,19 @@ def loss_weights(loss: dict[str, Any] | None) -> dict[str, float]:
     return out
 
 
+#: how the learning rates move over a fit (`SafetyLearner`, `lr_schedule`)
+LRSchedule = Literal["constant", "cosine"]
+
+
+def check_lr_schedule(schedule: str, max_steps: int | None) -> None:
+    """Raise ConfigError unless a schedule other than "constant" has a step count to run over."""
+    if schedule != "constant" and not (max_steps or 0) > 0:
+        raise ConfigError(
+            f"model.lr_schedule {schedule!r} runs over trainer.max_steps, which must be a count > 0, got "
+            f"{max_steps}"
+        )
+
+
 class SafetyLearner(pl.LightningModule):
     """Learn the gains of a safety layer (and optionally a policy) through closed-loop rollouts.
 
@@ -139,7 +152,12 @@ class SafetyLearner(pl.LightningModule):
         train_layer: learn the layer's gains (False: a frozen layer, with a policy).
         loss: weights of the loss terms, overriding `LOSS_WEIGHTS` key by key.
         barrier_margin: m, the margin of the soft minimum of h in the `barrier` term.
-        lr, policy_lr: Adam learning rates of the gains and of the policy.
+        lr, policy_lr: Adam learning rates of the gains and of the policy (the initial ones with a schedule).
+        lr_schedule: "constant" (default), or "cosine": both rates fall as
+            lr_k = lr · (f + (1 − f)·½(1 + cos(π k / N))) over the N = `trainer.max_steps` steps taken
+            (skipped steps do not advance it), f = `lr_final`, so that the late steps refine instead of
+            undoing what the early ones learned (a constant rate made mode (b) peak and then decay).
+        lr_final: f, the fraction of each rate left at the last step of the cosine schedule, in [0, 1].
         grad_clip: the gradient-norm clip.
         checkpoint_every: periods per checkpointed window of the rollout (memory ∝ one window); None keeps
             the whole graph.
@@ -177,6 +195,8 @@ class SafetyLearner(pl.LightningModule):
         barrier_margin: float = 0.1,
         lr: float = 0.05,
         policy_lr: float = 1e-3,
+        lr_schedule: LRSchedule = "constant",
+        lr_final: float = 0.1,
         grad_clip: float = 10.0,
         checkpoint_every: int | None = None,
         truncate_every: int | None = None,
@@ -236,6 +256,11 @@ class SafetyLearner(pl.LightningModule):
         self.weights = loss_weights(loss)
         self.barrier_margin = check_positive("model.barrier_margin", barrier_margin)
         self.lr, self.policy_lr = check_positive("model.lr", lr), check_positive("model.policy_lr", policy_lr)
+        check_option("model.lr_schedule", lr_schedule, LRSchedule)
+        self.lr_schedule = lr_schedule
+        if not (isinstance(lr_final, int | float) and not isinstance(lr_final, bool) and 0 <= lr_final <= 1):
+            raise ValueError(f"model.lr_final must be a float in [0, 1], got {lr_final!r}")
+        self.lr_final = float(lr_final)
         self.grad_clip = check_positive("model.grad_clip", grad_clip)
         if checkpoint_every is not None:
             check_count("model.checkpoint_every", checkpoint_every)
@@ -370,13 +395,27 @@ class SafetyLearner(pl.LightningModule):
         }
 
     # -- Lightning ------------------------------------------------------------------------------------
+    def lr_factor(self, step: int) -> float:
+        """The fraction of the configured rates used at optimizer step `step` (`lr_schedule`)."""
+        if self.lr_schedule == "constant":
+            return 1.0
+        N = self.trainer.max_steps
+        k = min(max(step, 0), N)
+        return self.lr_final + (1 - self.lr_final) * 0.5 * (1 + math.cos(math.pi * k / N))
+
     def configure_optimizers(self):
         groups = []
         if self.train_layer:
             groups.append({"params": list(self.layer.parameters()), "lr": self.lr})
         if self.policy is not None:
             groups.append({"params": list(self.policy.parameters()), "lr": self.policy_lr})
-        return torch.optim.Adam(groups)
+        optimizer = torch.optim.Adam(groups)
+        if self.lr_schedule == "constant":
+            return optimizer
+        check_lr_schedule(self.lr_schedule, self.trainer.max_steps)
+        # LambdaLR keeps its step count in the checkpoint, so a resumed fit continues the schedule
+        scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, self.lr_factor)
+        return {"optimizer": optimizer, "lr_scheduler": scheduler}  # stepped in training_step
 
     def training_step(self, batch: torch.Tensor, batch_idx: int) -> torch.Tensor:
         opt = self.optimizers()
@@ -405,6 +444,15 @@ class SafetyLearner(pl.LightningModule):
             opt.zero_grad()
             skipped = True
         B = batch.shape[0]
+        optimizer = getattr(opt, "optimizer", opt)
+        rates = {
+            f"train/lr_{g}": group["lr"]
+            for g, group in zip(self._groups(), optimizer.param_groups, strict=True)
+        }
+        self.log_dict(rates, batch_size=B)
+        scheduler = self.lr_schedulers()
+        if scheduler is not None and not skipped:  # manual optimization: the schedule is stepped here
+            scheduler.step()
         self.log_dict({f"train/{k}": v.detach() for k, v in terms.items()}, batch_size=B)
         self.log_dict({f"train/{k}": v for k, v in self.rates(traj).items()}, batch_size=B)
         self.log("train/grad_norm", float(norm), batch_size=B)
@@ -458,10 +506,17 @@ class SafetyLearner(pl.LightningModule):
         the rates it was made with; the config and the command line decide)."""
         opt = self.optimizers()
         optimizer = getattr(opt, "optimizer", opt)
-        rates = [self.lr] if self.train_layer else []
-        rates += [self.policy_lr] if self.policy is not None else []
+        rates = [self.lr if g == "gains" else self.policy_lr for g in self._groups()]
+        scheduler = self.lr_schedulers()
+        if scheduler is not None:  # the configured rates are the schedule's base; it keeps its step count
+            scheduler.base_lrs = list(rates)
+        factor = self.lr_factor(scheduler.last_epoch) if scheduler is not None else 1.0
         for group, lr in zip(optimizer.param_groups, rates, strict=True):
-            group["lr"] = lr
+            group["lr"] = lr * factor
+
+    def _groups(self) -> list[str]:
+        """The names of the optimizer's parameter groups, in order."""
+        return (["gains"] if self.train_layer else []) + (["policy"] if self.policy is not None else [])
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         """Refuse a checkpoint whose parameters do not fit this model's structure, by name."""

@@ -66,6 +66,9 @@ FIT = [
     ("--model.lr", "0", r"model\.lr must be a finite float > 0"),
     ("--model.lr", ".nan", r"model\.lr must be a finite float > 0"),
     ("--model.policy_lr", "-0.001", r"model\.policy_lr must be a finite float > 0"),
+    ("--model.lr_schedule", "linear", r"model\.lr_schedule"),
+    ("--model.lr_final", "1.5", r"model\.lr_final must be a float in \[0, 1\], got 1\.5"),
+    ("--model.lr_final", ".nan", r"model\.lr_final must be a float in \[0, 1\], got nan"),
     ("--model.grad_clip", "0", r"model\.grad_clip must be a finite float > 0"),
     ("--model.barrier_margin", "-0.1", r"model\.barrier_margin must be a finite float > 0"),
     ("--model.state_grad_clip", "-1", r"model\.state_grad_clip must be a finite float > 0"),
@@ -150,6 +153,12 @@ def _file(text: str) -> Callable[[dict], str]:
     return lambda _config: text
 
 
+def _with(config: dict, entries: dict[str, Any]) -> dict:
+    for key, value in entries.items():
+        set_dotted(config, key, value)
+    return config
+
+
 BALL = smoke()["model"]["layer"]["barriers"][0]
 LYAP = smoke()["model"]["layer"]["lyapunov"]
 RD = r"relative degree: .* relative_degree=3 contradicts the system"
@@ -186,6 +195,11 @@ CONFIG: list[tuple[str, Any, str]] = [
     ("model.layer.lyapunov", {**LYAP, "relative_degree": 3, "upsilon": [1.0] * 2, "beta": [1.0] * 2}, RD),
     ("model.layer.colour", "red", r"unknown key 'colour'"),
     ("model.task.tolerance", 0.0, r"tolerance"),
+    (
+        "<file>",
+        _file(yaml.safe_dump(_with(smoke(), {"trainer.max_steps": -1, "model.lr_schedule": "cosine"}))),
+        r"model\.lr_schedule 'cosine' runs over trainer\.max_steps, which must be a count > 0, got -1",
+    ),
 ]
 
 CONFIG_IDS = [f"{i}-{k}={'…' if callable(v) else v!r}"[:60] for i, (k, v, _) in enumerate(CONFIG)]

@@ -648,6 +648,46 @@ def test_an_explicit_checkpoint_keeps_the_config_and_command_line_settings(tmp_p
     assert "Traceback" not in out.stderr
 
 
+def _scalars(root: Path, tag: str) -> dict[int, float]:
+    """step → value of a TensorBoard scalar, over every version of the run's logs."""
+    values: dict[int, float] = {}
+    for events in sorted((root / "lightning_logs").glob("version_*/events.out.tfevents.*")):
+        acc = EventAccumulator(str(events), size_guidance={"scalars": 0})
+        acc.Reload()
+        if tag in acc.Tags()["scalars"]:
+            values.update({e.step: e.value for e in acc.Scalars(tag)})
+    return values
+
+
+def test_the_cosine_schedule_sets_both_rates_at_every_step_and_resumes_its_count(tmp_path):
+    """`lr_schedule: cosine`: the logged rates of the gains and of the policy at step k are
+    lr · (f + (1 − f)·½(1 + cos(πk/N))) for N = trainer.max_steps; a fit resumed with a longer
+    max_steps continues from the checkpoint's step (the schedule's count travels in the checkpoint)."""
+    f, lr, policy_lr = 0.2, 0.1, 0.01
+    args = ["--model.lr_schedule", "cosine", "--model.lr_final", str(f), "--model.policy", "{hidden: [4]}"]
+    args += ["--model.policy_lr", str(policy_lr), "--trainer.max_steps", "4"]
+    first = subprocess.run(fit_command(tmp_path, *args), cwd=ROOT, capture_output=True, text=True)
+    assert first.returncode == 0, first.stderr[-3000:]
+
+    def expected(k: int, N: int) -> float:
+        return f + (1 - f) * 0.5 * (1 + math.cos(math.pi * k / N))
+
+    gains, policy = _scalars(tmp_path, "train/lr_gains"), _scalars(tmp_path, "train/lr_policy")
+    assert sorted(gains) == [0, 1, 2, 3]
+    for k in range(4):
+        assert gains[k] == pytest.approx(lr * expected(k, 4), rel=1e-6)
+        assert policy[k] == pytest.approx(policy_lr * expected(k, 4), rel=1e-6)
+    ckpt = torch.load(tmp_path / "checkpoints" / "last.ckpt", weights_only=False)
+    rates = [g["lr"] for g in ckpt["optimizer_states"][0]["param_groups"]]
+    assert rates == pytest.approx([lr * f, policy_lr * f], rel=1e-12)  # after the 4th step: the floor
+    longer = [*args[:-1], "6", "--ckpt_path", "last"]
+    second = subprocess.run(fit_command(tmp_path, *longer), cwd=ROOT, capture_output=True, text=True)
+    assert second.returncode == 0, second.stderr[-3000:]
+    gains = _scalars(tmp_path, "train/lr_gains")
+    assert gains[4] == pytest.approx(lr * expected(4, 6), rel=1e-6)  # not lr · expected(0, 6): not restarted
+    assert gains[5] == pytest.approx(lr * expected(5, 6), rel=1e-6)
+
+
 def test_last_or_none_starts_afresh_and_test_without_a_checkpoint_says_what_it_measures(tmp_path, capsys):
     """`--ckpt_path last_or_none` with no last.ckpt trains from the config (where `last` is an error,
     tests/test_bad_input.py); `test` without `--ckpt_path` says that it measures the initial gains."""
