@@ -119,6 +119,15 @@ def loss_weights(loss: dict[str, Any] | None) -> dict[str, float]:
 LRSchedule = Literal["constant", "cosine"]
 
 
+#: what `SafetyLearner.history` records per training step and per validation
+LEARNING_CURVE_KEYS = ("objective", "goal_reached_rate", "at_goal_rate", "violation_rate")
+
+
+def _curve(measured: dict[str, float]) -> dict[str, float]:
+    """The `LEARNING_CURVE_KEYS` of a dict of measured rates (those present)."""
+    return {k: float(measured[k]) for k in LEARNING_CURVE_KEYS if k in measured}
+
+
 def check_lr_schedule(schedule: str, max_steps: int | None) -> None:
     """Raise ConfigError unless a schedule other than "constant" has a step count to run over."""
     if schedule != "constant" and not (max_steps or 0) > 0:
@@ -277,6 +286,10 @@ class SafetyLearner(pl.LightningModule):
         self.max_skipped_steps = check_count("model.max_skipped_steps", max_skipped_steps)
         self._skipped_in_a_row = 0
         self._skipped_total = 0
+        #: the learning curves: per optimizer step the training batch's rates and objective, per
+        #: validation its rates and objective (`LEARNING_CURVE_KEYS`); kept in every checkpoint, written
+        #: into fit_metrics.json ("history")
+        self.history: dict[str, list[dict[str, float]]] = {"train": [], "val": []}
         self._noise_fingerprint: float | None = None
 
     def rollout(
@@ -419,6 +432,7 @@ class SafetyLearner(pl.LightningModule):
 
     def training_step(self, batch: torch.Tensor, batch_idx: int) -> torch.Tensor:
         opt = self.optimizers()
+        step = self.global_step  # the updates the rolled-out parameters have had
         traj = self.rollout(batch, True, self.checkpoint_every, self.truncate_every, self.state_grad_clip)
         terms = self.loss_terms(traj)
         opt.zero_grad()
@@ -445,20 +459,24 @@ class SafetyLearner(pl.LightningModule):
             skipped = True
         B = batch.shape[0]
         optimizer = getattr(opt, "optimizer", opt)
-        rates = {
+        lrs = {
             f"train/lr_{g}": group["lr"]
             for g, group in zip(self._groups(), optimizer.param_groups, strict=True)
         }
-        self.log_dict(rates, batch_size=B)
+        self.log_dict(lrs, batch_size=B)
         scheduler = self.lr_schedulers()
         if scheduler is not None and not skipped:  # manual optimization: the schedule is stepped here
             scheduler.step()
+        rates = self.rates(traj)
         self.log_dict({f"train/{k}": v.detach() for k, v in terms.items()}, batch_size=B)
-        self.log_dict({f"train/{k}": v for k, v in self.rates(traj).items()}, batch_size=B)
+        self.log_dict({f"train/{k}": v for k, v in rates.items()}, batch_size=B)
         self.log("train/grad_norm", float(norm), batch_size=B)
         self.log("train/nonfinite_grads", float(nonfinite), batch_size=B)
         self.log("train/skipped_step", float(skipped), batch_size=B)
         self._skipped_total += int(skipped)
+        if not skipped:
+            measured = {**rates, "objective": float(terms["total"].detach())}
+            self.history["train"].append({"step": step, **_curve(measured)})
         self.log("train/skipped_steps_total", float(self._skipped_total), batch_size=B)
         self._skipped_in_a_row = self._skipped_in_a_row + 1 if skipped else 0
         if self._skipped_in_a_row >= self.max_skipped_steps:
@@ -518,8 +536,12 @@ class SafetyLearner(pl.LightningModule):
         """The names of the optimizer's parameter groups, in order."""
         return (["gains"] if self.train_layer else []) + (["policy"] if self.policy is not None else [])
 
+    def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        checkpoint["learning_curves"] = self.history
+
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
-        """Refuse a checkpoint whose parameters do not fit this model's structure, by name."""
+        """Refuse a checkpoint whose parameters do not fit this model's structure, by name; take its
+        learning curves (a resumed fit continues them)."""
         theirs = checkpoint.get("state_dict")
         if not isinstance(theirs, dict):
             raise ConfigError("--ckpt_path: the checkpoint holds no state_dict (not a training checkpoint)")
@@ -536,6 +558,9 @@ class SafetyLearner(pl.LightningModule):
                     f"--ckpt_path: the checkpoint does not fit the configured model: {key!r} has shape "
                     f"{tuple(theirs[key].shape)} there and {tuple(ours[key].shape)} here"
                 )
+        curves = checkpoint.get("learning_curves")
+        if isinstance(curves, dict):
+            self.history = {"train": list(curves.get("train", [])), "val": list(curves.get("val", []))}
 
     def on_train_batch_end(self, outputs, batch, batch_idx) -> None:
         self._log_gains()
@@ -555,10 +580,13 @@ class SafetyLearner(pl.LightningModule):
         """Without a progress bar (`trainer.enable_progress_bar: false`, a log file), one line per
         validation, so that a long fit is never silent until its end."""
         trainer = self.trainer
-        if trainer.sanity_checking or trainer.progress_bar_callback is not None or not trainer.is_global_zero:
+        if trainer.sanity_checking:
             return
         m = {k: float(v) for k, v in trainer.callback_metrics.items() if k.startswith("val/")}
         if "val/objective" not in m:
+            return
+        self.history["val"].append({"step": self.global_step, **_curve({k[4:]: v for k, v in m.items()})})
+        if trainer.progress_bar_callback is not None or not trainer.is_global_zero:
             return
         print(
             f"step {self.global_step}/{trainer.max_steps}: val/objective {m['val/objective']:.4g}, "
@@ -842,6 +870,7 @@ class LayerExport(pl.Callback):
             "before": None if self.before is None else self.before.to_dict(),
             "after": after.to_dict(),
             "gains": pl_module.gains(),
+            "history": pl_module.history,
         }
         import json
 

@@ -201,6 +201,16 @@ def test_smoke_fit_writes_checkpoints_layer_and_before_after_metrics(smoke_run):
     assert report["before"]["trajectories"] == report["after"]["trajectories"] == 16
     assert report["gains"] != {} and seconds < 120
     assert not list(ckpt.glob(".*tmp"))
+    # the learning curves: every step's training rates and every validation's, as TensorBoard has them
+    history = report["history"]
+    assert [r["step"] for r in history["train"]] == [0, 1, 2]
+    assert [r["step"] for r in history["val"]] == [3]
+    logged = _scalars(root, "val/goal_reached_rate")
+    assert history["val"][0]["goal_reached_rate"] == pytest.approx(logged[max(logged)], rel=1e-6)
+    objectives = _scalars(root, "train/total")
+    assert [r["objective"] for r in history["train"]] == pytest.approx(
+        [objectives[k] for k in sorted(objectives)], rel=1e-6
+    )
 
 
 def test_last_checkpoint_is_the_latest_step_even_when_the_objective_did_not_improve(tmp_path):
@@ -659,7 +669,7 @@ def _scalars(root: Path, tag: str) -> dict[int, float]:
     return values
 
 
-def test_the_cosine_schedule_sets_both_rates_at_every_step_and_resumes_its_count(tmp_path):
+def test_the_cosine_schedule_sets_both_rates_at_every_step_and_resumes_its_count_and_curves(tmp_path):
     """`lr_schedule: cosine`: the logged rates of the gains and of the policy at step k are
     lr · (f + (1 − f)·½(1 + cos(πk/N))) for N = trainer.max_steps; a fit resumed with a longer
     max_steps continues from the checkpoint's step (the schedule's count travels in the checkpoint)."""
@@ -686,6 +696,15 @@ def test_the_cosine_schedule_sets_both_rates_at_every_step_and_resumes_its_count
     gains = _scalars(tmp_path, "train/lr_gains")
     assert gains[4] == pytest.approx(lr * expected(4, 6), rel=1e-6)  # not lr · expected(0, 6): not restarted
     assert gains[5] == pytest.approx(lr * expected(5, 6), rel=1e-6)
+    history = json.loads((tmp_path / "checkpoints" / "fit_metrics.json").read_text())["history"]
+    assert [r["step"] for r in history["train"]] == [
+        0,
+        1,
+        2,
+        3,
+        4,
+        5,
+    ]  # the curves continue across the resume
 
 
 def test_last_or_none_starts_afresh_and_test_without_a_checkpoint_says_what_it_measures(tmp_path, capsys):
