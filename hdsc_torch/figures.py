@@ -118,3 +118,28 @@ def _sample_panel(ax, x: torch.Tensor, t: torch.Tensor, goal: Goal, layer: Safet
     ax.axhline(goal.target[dims.index(d)], color="k", ls="--", lw=0.8)
     ax.set_xlabel("t (s)")
     ax.set_ylabel(names[d])
+
+
+def learning_figure(histories: dict[str, dict]):
+    """One panel per fit (label → `SafetyLearner.history`): the goal-reached and at-the-goal-at-T rates of
+    every training batch (thin lines) and of every validation (markers) over the optimizer steps."""
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(5 * len(histories), 3.6), layout="constrained")
+    axes = fig.subplots(1, len(histories), squeeze=False)[0]
+    for ax, (label, history) in zip(axes, histories.items(), strict=True):
+        for key, name, colour in (
+            ("goal_reached_rate", "goal reached", "C0"),
+            ("at_goal_rate", "at the goal at T", "C1"),
+        ):
+            train = [(r["step"], r[key]) for r in history.get("train", []) if key in r]
+            val = [(r["step"], r[key]) for r in history.get("val", []) if key in r]
+            if train:
+                ax.plot(*zip(*train, strict=True), color=colour, lw=0.8, alpha=0.6, label=f"training: {name}")
+            if val:
+                ax.plot(*zip(*val, strict=True), "o-", color=colour, label=f"validation: {name}")
+        ax.set_xlabel("optimizer step")
+        ax.set_ylim(-0.03, 1.03)
+        ax.set_title(label, fontsize=9)
+        ax.legend(fontsize=7)
+    return fig

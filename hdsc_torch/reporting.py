@@ -29,6 +29,7 @@ __all__ = [
     "BEFORE_AFTER_COLUMNS",
     "Column",
     "before_after_table",
+    "learning_table",
     "scalars",
     "summary",
     "table_cells",
@@ -256,3 +257,62 @@ def _numbers(d: dict, prefix: str = "") -> Iterator[tuple[str, int | float]]:
             continue
         elif isinstance(value, int | float) and math.isfinite(value):
             yield f"{prefix}{key}", value
+
+
+# -- learning curves (`SafetyLearner.history`, fit_metrics.json "history") --------------------------------
+@dataclass(frozen=True)
+class LearningSummary:
+    """What a fit's validation curve says about its stability: the best validation goal rate and its step
+    (the first step at that rate), the last one, and the largest fall after the best (points of the rate,
+    ≥ 0), over `validations` validations; `exported` is the step whose weights the fit exported."""
+
+    validations: int
+    best: float
+    best_step: int
+    last: float
+    largest_fall: float
+    exported: int | None
+
+
+def learning_summary(history: dict, exported: int | None = None) -> LearningSummary | None:
+    """The `LearningSummary` of a fit's history (None without a validation)."""
+    val = [r for r in history.get("val", []) if "goal_reached_rate" in r]
+    if not val:
+        return None
+    rates = [float(r["goal_reached_rate"]) for r in val]
+    best = max(rates)
+    i = rates.index(best)
+    return LearningSummary(
+        validations=len(val),
+        best=best,
+        best_step=int(val[i]["step"]),
+        last=rates[-1],
+        largest_fall=best - min(rates[i:]),
+        exported=exported,
+    )
+
+
+def learning_table(fits: dict[str, LearningSummary]) -> str:
+    """A markdown table of fits (label → `LearningSummary`), rates in percent."""
+    cells = [
+        [
+            "fit",
+            "validations",
+            "best validation goal rate (step)",
+            "last validation goal rate",
+            "largest fall after the best",
+            "exported step",
+        ]
+    ]
+    for label, s in fits.items():
+        cells.append(
+            [
+                label,
+                str(s.validations),
+                f"{100 * s.best:.1f} % ({s.best_step})",
+                f"{100 * s.last:.1f} %",
+                f"{100 * s.largest_fall:.1f} points",
+                "—" if s.exported is None else str(s.exported),
+            ]
+        )
+    return to_markdown(cells)

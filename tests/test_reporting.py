@@ -138,3 +138,27 @@ def test_an_unknown_key_is_an_error_that_names_it():
     d = _suite()["after"]
     with pytest.raises(ValueError, match="violation_rate"):
         ClosedLoopMetrics.from_dict({**d, "violation_rate": 0.1})
+
+
+def test_learning_summary_finds_the_best_validation_and_the_largest_fall_after_it():
+    from hdsc_torch.figures import learning_figure
+    from hdsc_torch.reporting import learning_summary, learning_table
+
+    history = {
+        "train": [{"step": k, "goal_reached_rate": k / 20, "at_goal_rate": k / 40} for k in range(20)],
+        "val": [
+            {"step": 5, "goal_reached_rate": 0.25, "at_goal_rate": 0.1},
+            {"step": 10, "goal_reached_rate": 0.8125, "at_goal_rate": 0.5},
+            {"step": 15, "goal_reached_rate": 0.6875, "at_goal_rate": 0.5},
+            {"step": 20, "goal_reached_rate": 0.8125, "at_goal_rate": 0.75},
+        ],
+    }
+    s = learning_summary(history, exported=10)
+    assert (s.validations, s.best, s.best_step, s.last) == (4, 0.8125, 10, 0.8125)
+    assert s.largest_fall == 0.8125 - 0.6875  # the first best is the reference, not the later tie
+    assert learning_summary({"train": history["train"], "val": []}) is None
+    table = learning_table({"mode (b)": s})
+    assert "| mode (b) | 4 | 81.2 % (10) | 81.2 % | 12.5 points | 10 |" in table
+    fig = learning_figure({"a": history, "b": {"train": history["train"]}})
+    axes = fig.get_axes()
+    assert len(axes) == 2 and len(axes[0].lines) == 4 and len(axes[1].lines) == 2
