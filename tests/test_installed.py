@@ -12,7 +12,8 @@ configured index.
 Then, with the working directory a scratch folder that holds only `my_system.py` (a cart on a rail: a
 double integrator in SI units, the control a force in newtons; a wall as a `StateFunction` of the user's,
 r_b = 2, one of its class-K functions the user's own; a sliding-surface Lyapunov function, r_l = 1; a PD
-controller of the user's as u_ref) and `my.yaml`, it runs `hdsc-train fit`,
+controller of the user's as u_ref; in the suite also the package's `BacksteppingLyapunov`, which takes
+the cart's f through `StateFunction.bind`) and `my.yaml`, it runs `hdsc-train fit`,
 `validate --ckpt_path last`, `test --ckpt_path last`, `hdsc-evaluate --layer` and `hdsc-compare`, and a
 tiny `hdsc-train fit` of the packaged default config with no `--config` from yet another directory. Each
 command must exit 0 and write its results with finite numbers. The times of the install and of each
@@ -177,6 +178,14 @@ controllers:
   - name: checkpoint
     label: the checkpoint fit exported
     checkpoint: runs/my/checkpoints
+  - name: backstepping
+    label: the package's backstepping CLF on the user's cart (its f through StateFunction.bind)
+    set:
+      model.layer.lyapunov:
+        function: {class: BacksteppingLyapunov, kwargs: {goal: [1.5], dims: [0], gain: 1.0, max_speed: 1.0}}
+        relative_degree: 1
+        d: 0.0
+        decay: 1.0
 """
 
 
@@ -391,7 +400,7 @@ def test_user_system_through_every_command(installed):
         cwd=work,
     )
     compared = json.loads((work / "out" / "compare" / "metrics.json").read_text())
-    assert list(compared["controllers"]) == ["clf", "learned", "checkpoint"]
+    assert list(compared["controllers"]) == ["clf", "learned", "checkpoint", "backstepping"]
     for name, metrics in compared["controllers"].items():
         assert metrics["trajectories"] == 8, name
         assert _finite_numbers(metrics), name
