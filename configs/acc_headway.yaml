@@ -46,7 +46,7 @@ model:
   dt: 0.02
   integrator: {method: rk4, substeps: 1}
   lr: 0.1
-  state_grad_clip: 0.1
+  state_grad_clip: 3.2  # ‖∂ℓ_b/∂x_k‖ ≤ c per trajectory, any batch size (hdsc_torch.sim.Backprop)
   causal_safety: true
   checkpoint_every: null
 data:

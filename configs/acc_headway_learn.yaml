@@ -40,7 +40,7 @@ model:
   dt: 0.02
   integrator: {method: rk4, substeps: 1}
   lr: 0.1
-  state_grad_clip: 0.1
+  state_grad_clip: 1.6  # ‖∂ℓ_b/∂x_k‖ ≤ c per trajectory, any batch size (hdsc_torch.sim.Backprop)
   causal_safety: true
   checkpoint_every: null
 data:

@@ -44,7 +44,7 @@ model:
   lr: 0.05
   policy: {hidden: [64, 64]}
   policy_lr: 0.001
-  state_grad_clip: 0.1
+  state_grad_clip: 1.6  # ‖∂ℓ_b/∂x_k‖ ≤ c per trajectory, any batch size (hdsc_torch.sim.Backprop)
   causal_safety: true
   checkpoint_every: null
 data:

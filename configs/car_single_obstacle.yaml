@@ -41,7 +41,7 @@ model:
   T: 8.0
   dt: 0.01
   lr: 0.1
-  state_grad_clip: 0.1  # per-trajectory clip of the gradient into each state (hdsc_torch.sim.Backprop)
+  state_grad_clip: 3.2  # ‖∂ℓ_b/∂x_k‖ ≤ c per trajectory, any batch size (hdsc_torch.sim.Backprop)
   checkpoint_every: null
 data:
   batch_size: 32

@@ -54,7 +54,7 @@ model:
   T: 8.0
   dt: 0.01
   lr: 0.1
-  state_grad_clip: 0.1  # per-trajectory clip of the gradient into each state (hdsc_torch.sim.Backprop)
+  state_grad_clip: 3.2  # ‖∂ℓ_b/∂x_k‖ ≤ c per trajectory, any batch size (hdsc_torch.sim.Backprop)
   causal_safety: true  # safety terms judge the visited states at fixed gains (docs/devnotes/closed_loop.md §7)
   checkpoint_every: null  # the whole 8 s graph: about 1 GB at batch 32, and 3× faster than checkpointing
 data:

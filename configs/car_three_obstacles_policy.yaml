@@ -50,7 +50,7 @@ model:
   lr: 0.05
   policy: {hidden: [64, 64]}
   policy_lr: 0.001
-  state_grad_clip: 0.1  # per-trajectory clip of the gradient into each state (hdsc_torch.sim.Backprop)
+  state_grad_clip: 3.2  # ‖∂ℓ_b/∂x_k‖ ≤ c per trajectory, any batch size (hdsc_torch.sim.Backprop)
   checkpoint_every: null  # the whole 8 s graph: about 1 GB at batch 32, and 3× faster than checkpointing
 data:
   batch_size: 32

@@ -43,7 +43,7 @@ model:
   x0: [-1.5707963267948966, 0.0, -1.5707963267948966, 0.0, 0.0, 0.0, 0.0, 0.0]
   T: 10.0
   dt: 0.01
-  state_grad_clip: 0.1  # per-trajectory clip of the gradient into each state (hdsc_torch.sim.Backprop)
+  state_grad_clip: 0.8  # ‖∂ℓ_b/∂x_k‖ ≤ c per trajectory, any batch size (hdsc_torch.sim.Backprop)
   checkpoint_every: 500
 data:
   batch_size: 8

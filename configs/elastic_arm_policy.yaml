@@ -45,7 +45,7 @@ model:
   policy: {hidden: [64, 64]}
   policy_lr: 0.003
   dt: 0.01
-  state_grad_clip: 0.1  # per-trajectory clip of the gradient into each state (hdsc_torch.sim.Backprop)
+  state_grad_clip: 0.8  # ‖∂ℓ_b/∂x_k‖ ≤ c per trajectory, any batch size (hdsc_torch.sim.Backprop)
   checkpoint_every: 500
 data:
   batch_size: 8

@@ -45,7 +45,7 @@ model:
   T: 1.0
   dt: 0.01
   lr: 0.1
-  state_grad_clip: 0.1  # per-trajectory clip of the gradient into each state (hdsc_torch.sim.Backprop)
+  state_grad_clip: 0.4  # ‖∂ℓ_b/∂x_k‖ ≤ c per trajectory, any batch size (hdsc_torch.sim.Backprop)
   checkpoint_every: 25
 data:
   batch_size: 4

@@ -127,7 +127,7 @@ def main(argv: list[str] | None = None) -> None:
 
     pl.seed_everything(0, verbose=False)
     experiment = Experiment(layer, GOAL, x0.tolist(), x0_spread=[0.05, 0.05], T=2.0, dt=0.02)
-    learner = SafetyLearner(experiment, lr=0.05, state_grad_clip=0.1)  # trains `layer` in place
+    learner = SafetyLearner(experiment, lr=0.05, state_grad_clip=0.4)  # trains `layer` in place
     _, before = learner.experiment.held_out(args.trajectories)
     print("before training:\n" + summary(before))
 

@@ -76,7 +76,7 @@ def main(argv: list[str] | None = None) -> None:
     for step in range(args.steps):
         starts = x0 + 0.05 * (2 * torch.rand(args.batch, 2, generator=g, dtype=D) - 1)
         roll = simulate(
-            system, policy.solve, starts, args.T, dt, [h], g, gradients=Backprop(state_grad_clip=1.0)
+            system, policy.solve, starts, args.T, dt, [h], g, gradients=Backprop(state_grad_clip=16.0)
         )
         d = goal.distance(roll.x)  # (S + 1, B)
         loss = ((d[1:] / d[0]) ** 2).mean() + 0.01 * ((roll.u / 5.0) ** 2).mean()

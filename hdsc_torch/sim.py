@@ -84,11 +84,14 @@ class Backprop:
             car: gradient norms of 1e4 … 1e11 once cars pass close to the goal, where the Lyapunov row's
             reciprocal 1/χ is large); truncation trades that exactness for a usable signal. The gains still
             receive the gradient of every period's control.
-        state_grad_clip: c: the gradient flowing back into each state x_k is clipped, per trajectory, to
-            norm c — the explosion is bounded while the long-horizon direction of the sensitivity is kept.
-            On the three-obstacle car the exact gradient norm reached 1e4 … 1e11 and training from d = 0
-            ended with 0/1000 goals; with c = 0.1 the norm stayed below 2 and 200/200 held-out cars reached
-            the goal (truncation to 25 or 100 periods: 1 and 6 of 200).
+        state_grad_clip: c: the gradient flowing back into each state x_k^b of the B trajectories is
+            clipped, per trajectory, to norm c/B — for a loss L = (1/B) Σ_b ℓ_b, a batch mean, that bounds
+            ‖∂ℓ_b/∂x_k^b‖, the trajectory's own term, by c, whatever the batch size (a bound on the gradient
+            of the mean itself would loosen B-fold as the batch grows). The explosion is bounded while the
+            long-horizon direction of the sensitivity is kept. On the three-obstacle car (B = 32) the exact
+            gradient norm reached 1e4 … 1e11 and training from d = 0 ended with 0/1000 goals; with
+            c = 3.2 the norm stayed below 2 and 200/200 held-out cars reached the goal (truncation to 25 or
+            100 periods: 1 and 6 of 200).
     """
 
     checkpoint_every: int | None = None
@@ -319,9 +322,12 @@ def _window(
 
 
 def _clip_rows(limit: float):
+    """The hook clipping each row b of ∂L/∂x (B, n) to norm limit/B (`Backprop.state_grad_clip`)."""
+
     def hook(g: torch.Tensor) -> torch.Tensor:
+        per_row = limit / g.shape[0]
         norm = torch.linalg.vector_norm(g, dim=1, keepdim=True)
-        return g * (limit / norm.clamp_min(limit))
+        return g * (per_row / norm.clamp_min(per_row))
 
     return hook
 

@@ -172,8 +172,9 @@ class SafetyLearner(pl.LightningModule):
             the whole graph.
         truncate_every: the gradient reaches back at most this many periods (truncated backpropagation
             through time, `hdsc_torch.sim.Backprop`); None: exact gradients through the whole horizon.
-        state_grad_clip: clip, per trajectory, the norm of the gradient flowing back into each state
-            (`hdsc_torch.sim.Backprop`); None: exact gradients.
+        state_grad_clip: c: the gradient of each trajectory's own loss term into each of its states is
+            clipped to norm c (`hdsc_torch.sim.Backprop`: ∂L/∂x_k^b to c/B for the batch-mean loss L, so
+            that c means the same at every batch size); None: exact gradients.
         causal_safety: evaluate the `elastic` and `recovery` terms with the towers' gains held fixed
             (`_frozen_safety_terms`), so that they reach the gains only through the closed loop's states
             and controls; False: the rollout's own values, whose direct derivative in the gains rewards

@@ -81,6 +81,24 @@ def _judged_elastic(judge, traj, infeasible) -> float:
     return float(shortfall.sum(dim=2).mean())
 
 
+def test_the_state_gradient_clip_means_the_same_at_every_batch_size():
+    """`state_grad_clip` bounds the gradient of each trajectory's own loss term: one episode alone and the
+    same episode four times (the same batch-mean loss) give the same gradient while the clip binds. A bound
+    on the gradient of the mean itself would be four times looser in the batch of four."""
+    m = chain_learner(state_grad_clip=1e-3)
+
+    def gradient(ids, clip):
+        m.zero_grad()
+        loss = m.loss_terms(m.rollout(torch.tensor(ids), True, None, None, clip))["total"]
+        loss.backward()
+        return torch.cat([p.grad.flatten() for p in m.layer.parameters() if p.grad is not None])
+
+    one, four = gradient([3], 1e-3), gradient([3, 3, 3, 3], 1e-3)
+    exact = gradient([3], None)
+    assert not torch.allclose(one, exact, rtol=1e-3)  # the clip binds
+    torch.testing.assert_close(four, one, rtol=1e-12, atol=1e-15)
+
+
 def test_causal_safety_judges_the_visited_states_at_fixed_gains():
     """With `causal_safety` the elastic and recovery terms keep their values, and the gradient of the
     elastic term in the gains is that of the rollout judged by a frozen copy of the layer after x_0 (central
