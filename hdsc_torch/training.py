@@ -410,7 +410,8 @@ class SafetyLearner(pl.LightningModule):
 
     # -- Lightning ------------------------------------------------------------------------------------
     def lr_factor(self, step: int) -> float:
-        """The fraction of the configured rates used at optimizer step `step` (`lr_schedule`)."""
+        """The fraction of the configured rates used at optimizer step `step` (`lr_schedule`); skipped
+        steps do not advance `global_step`, so they do not advance the schedule either."""
         if self.lr_schedule == "constant":
             return 1.0
         N = self.trainer.max_steps
@@ -423,17 +424,26 @@ class SafetyLearner(pl.LightningModule):
             groups.append({"params": list(self.layer.parameters()), "lr": self.lr})
         if self.policy is not None:
             groups.append({"params": list(self.policy.parameters()), "lr": self.policy_lr})
-        optimizer = torch.optim.Adam(groups)
-        if self.lr_schedule == "constant":
-            return optimizer
         check_lr_schedule(self.lr_schedule, self.trainer.max_steps)
-        # LambdaLR keeps its step count in the checkpoint, so a resumed fit continues the schedule
-        scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, self.lr_factor)
-        return {"optimizer": optimizer, "lr_scheduler": scheduler}  # stepped in training_step
+        return torch.optim.Adam(groups)
+
+    def _set_rates(self) -> dict[str, float]:
+        """Each group's rate for the coming step: the configured rate × `lr_factor(global_step)`. A function
+        of the step count alone (no scheduler state), so that a fit resumed from any checkpoint, one
+        written under another schedule included, continues on the same curve."""
+        opt = self.optimizers()
+        optimizer = getattr(opt, "optimizer", opt)
+        factor = self.lr_factor(self.global_step)
+        rates = {}
+        for g, group in zip(self._groups(), optimizer.param_groups, strict=True):
+            group["lr"] = (self.lr if g == "gains" else self.policy_lr) * factor
+            rates[f"train/lr_{g}"] = group["lr"]
+        return rates
 
     def training_step(self, batch: torch.Tensor, batch_idx: int) -> torch.Tensor:
         opt = self.optimizers()
         step = self.global_step  # the updates the rolled-out parameters have had
+        lrs = self._set_rates()
         traj = self.rollout(batch, True, self.checkpoint_every, self.truncate_every, self.state_grad_clip)
         terms = self.loss_terms(traj)
         opt.zero_grad()
@@ -459,15 +469,7 @@ class SafetyLearner(pl.LightningModule):
             opt.zero_grad()
             skipped = True
         B = batch.shape[0]
-        optimizer = getattr(opt, "optimizer", opt)
-        lrs = {
-            f"train/lr_{g}": group["lr"]
-            for g, group in zip(self._groups(), optimizer.param_groups, strict=True)
-        }
         self.log_dict(lrs, batch_size=B)
-        scheduler = self.lr_schedulers()
-        if scheduler is not None and not skipped:  # manual optimization: the schedule is stepped here
-            scheduler.step()
         rates = self.rates(traj)
         self.log_dict({f"train/{k}": v.detach() for k, v in terms.items()}, batch_size=B)
         self.log_dict({f"train/{k}": v for k, v in rates.items()}, batch_size=B)
@@ -523,15 +525,7 @@ class SafetyLearner(pl.LightningModule):
     def on_train_start(self) -> None:
         """The configured learning rates, also after resuming (the optimizer state in a checkpoint carries
         the rates it was made with; the config and the command line decide)."""
-        opt = self.optimizers()
-        optimizer = getattr(opt, "optimizer", opt)
-        rates = [self.lr if g == "gains" else self.policy_lr for g in self._groups()]
-        scheduler = self.lr_schedulers()
-        if scheduler is not None:  # the configured rates are the schedule's base; it keeps its step count
-            scheduler.base_lrs = list(rates)
-        factor = self.lr_factor(scheduler.last_epoch) if scheduler is not None else 1.0
-        for group, lr in zip(optimizer.param_groups, rates, strict=True):
-            group["lr"] = lr * factor
+        self._set_rates()
 
     def _groups(self) -> list[str]:
         """The names of the optimizer's parameter groups, in order."""

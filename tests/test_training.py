@@ -690,7 +690,7 @@ def _scalars(root: Path, tag: str) -> dict[int, float]:
 def test_the_cosine_schedule_sets_both_rates_at_every_step_and_resumes_its_count_and_curves(tmp_path):
     """`lr_schedule: cosine`: the logged rates of the gains and of the policy at step k are
     lr · (f + (1 − f)·½(1 + cos(πk/N))) for N = trainer.max_steps; a fit resumed with a longer
-    max_steps continues from the checkpoint's step (the schedule's count travels in the checkpoint)."""
+    max_steps continues from the checkpoint's step (the rates are a function of the step count alone)."""
     f, lr, policy_lr = 0.2, 0.1, 0.01
     args = ["--model.lr_schedule", "cosine", "--model.lr_final", str(f), "--model.policy", "{hidden: [4]}"]
     args += ["--model.policy_lr", str(policy_lr), "--trainer.max_steps", "4"]
@@ -707,7 +707,9 @@ def test_the_cosine_schedule_sets_both_rates_at_every_step_and_resumes_its_count
         assert policy[k] == pytest.approx(policy_lr * expected(k, 4), rel=1e-6)
     ckpt = torch.load(tmp_path / "checkpoints" / "last.ckpt", weights_only=False)
     rates = [g["lr"] for g in ckpt["optimizer_states"][0]["param_groups"]]
-    assert rates == pytest.approx([lr * f, policy_lr * f], rel=1e-12)  # after the 4th step: the floor
+    assert rates == pytest.approx(
+        [lr * expected(3, 4), policy_lr * expected(3, 4)], rel=1e-12
+    )  # the last step's
     longer = [*args[:-1], "6", "--ckpt_path", "last"]
     second = subprocess.run(fit_command(tmp_path, *longer), cwd=ROOT, capture_output=True, text=True)
     assert second.returncode == 0, second.stderr[-3000:]
