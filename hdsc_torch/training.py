@@ -15,7 +15,6 @@ ids are fixed, held out, and start from x0 exactly.
 | `goal` | d(x_S)/d₀, the final distance | 1 |
 | `goal_integral` | (1/S) Σ_k d(x_k)/d₀, its time integral over T | 1 |
 | `rate` | ρ(x_S)/d₀, ρ = (tol/rate_tol)‖x_R‖ the final rates (0 without `rate_dims`) | 0 |
-| `reach` | relu(min_k q(x_k) − 1), q = max(d/tol, ‖x_R‖/rate_tol): how far the goal region was missed | 0 |
 | `effort` | (1/S) Σ_k ‖u_k ⊘ ū‖², ū the half-width of the box | 0.01 |
 | `barrier` | Σ_j relu(m − softmin_k h_j(x_k)) / m, softmin at temperature m/4 | 100 |
 | `elastic` | (1/S) Σ_k Σ_j the normalised violation of hard row j (elastic solves) | 100 |
@@ -63,7 +62,6 @@ from hdsc_torch.margin import NoiseMargin
 from hdsc_torch.metrics import ClosedLoopMetrics, closed_loop_metrics
 from hdsc_torch.reporting import before_after_table
 from hdsc_torch.sim import Backprop, Rollout
-from hdsc_torch.task import Goal
 
 __all__ = [
     "LOSS_WEIGHTS",
@@ -87,7 +85,6 @@ LOSS_WEIGHTS = {
     "goal": 1.0,
     "goal_integral": 1.0,
     "rate": 0.0,
-    "reach": 0.0,
     "effort": 0.01,
     "barrier": 100.0,
     "elastic": 100.0,
@@ -120,26 +117,6 @@ def loss_weights(loss: dict[str, Any] | None) -> dict[str, float]:
 
 #: how the learning rates move over a fit (`SafetyLearner`, `lr_schedule`)
 LRSchedule = Literal["constant", "cosine"]
-
-
-def _reach(goal: Goal, x: torch.Tensor) -> torch.Tensor:
-    """The `reach` loss term of the states x (S, B, n): with q = max(d/tol, ‖x_R‖/rate_tol) (d/tol alone
-    without `rate_dims`), the goal region is {q ≤ 1} (`Goal.reached`), and
-
-        reach = (1/B) Σ_b relu(min_k q(x_k^b) − 1),
-
-    0 exactly for a trajectory that entered the region at some period end, otherwise its closest approach
-    beyond it in units of the tolerance; the gradient reaches the closest period. It measures what
-    `goal_reached_rate` counts, which the distance terms do not: near the goal they reward a small mean
-    distance whether or not the rates ever fall within their tolerance (the pendulum's policies learned to
-    circle the goal, docs/devnotes/closed_loop.md §12). A hard minimum, not a soft one: a soft minimum over
-    S periods is biased low by up to τ log S and would call a trajectory that hovers just outside reached."""
-    q = goal.distance(x) / goal.tolerance  # (S, B)
-    if goal.rate_dims:
-        assert goal.rate_tolerance is not None
-        rates = torch.linalg.vector_norm(x[..., list(goal.rate_dims)], dim=-1) / goal.rate_tolerance
-        q = torch.maximum(q, rates)
-    return torch.relu(q.amin(dim=0) - 1).mean()
 
 
 #: what `SafetyLearner.history` records per training step and per validation
@@ -346,7 +323,6 @@ class SafetyLearner(pl.LightningModule):
             "goal": (d[-1] / d0).mean(),
             "goal_integral": (d[1:] / d0).mean(),
             "rate": traj.x.new_zeros(()),
-            "reach": traj.x.new_zeros(()),
             "effort": ((traj.u / radius) ** 2).sum(dim=2).mean(),
             "barrier": traj.x.new_zeros(()),
             "elastic": traj.elastic.sum(dim=2).mean(),
@@ -360,8 +336,6 @@ class SafetyLearner(pl.LightningModule):
                 traj.x[-1][:, list(goal.rate_dims)], dim=1
             )  # (B,)
             terms["rate"] = (rho / d0).mean()
-        if self.weights["reach"]:
-            terms["reach"] = _reach(goal, traj.x[1:])
         if traj.h.shape[2]:
             soft_min = -tau * torch.logsumexp(-traj.h / tau, dim=0)  # (B, K)
             terms["barrier"] = (torch.relu(m - soft_min) / m).sum(dim=1).mean()

@@ -154,29 +154,6 @@ def test_rate_term_measures_the_goal_rates_in_units_of_its_tolerance():
     assert float(chain_learner().loss_terms(traj)["rate"]) == 0.0
 
 
-def test_reach_term_is_zero_exactly_for_the_trajectories_that_entered_the_goal_region():
-    """`reach` = mean_b relu(min_k max(d/tol, |x₁|/rate_tol) − 1), checked against a loop over the
-    periods; it is 0 for a trajectory exactly when `Goal.reached` holds at one of its period ends, and its
-    gradient reaches the gains (the closest period's state depends on them)."""
-    task = {"target": [0.8], "dims": [0], "tolerance": 0.05, "rate_dims": [1], "rate_tolerance": 0.2}
-    m = chain_learner(task=task, loss={"reach": 1.0}, T=2.0)
-    traj = m.rollout(torch.arange(6), True, None)
-    terms = m.loss_terms(traj)
-    goal = m.experiment.goal
-    expected = []
-    for b in range(traj.x.shape[1]):
-        closest = min(
-            max(abs(float(x[0]) - 0.8) / 0.05, abs(float(x[1])) / 0.2) for x in traj.x[1:, b].detach()
-        )
-        expected.append(max(closest - 1.0, 0.0))
-        assert (expected[-1] == 0.0) == bool(goal.reached(traj.x[1:, b]).any())
-    assert float(terms["reach"]) == pytest.approx(sum(expected) / len(expected), rel=1e-12)
-    assert 0 < sum(e == 0.0 for e in expected) < len(expected)  # both kinds are in the batch
-    terms["reach"].backward()
-    assert any(p.grad is not None and bool(p.grad.abs().sum() > 0) for p in m.layer.parameters())
-    assert float(chain_learner(task=task).loss_terms(traj)["reach"]) == 0.0  # weight 0: not computed
-
-
 def test_rollout_noise_increments_have_variance_sigma2_dt():
     m = chain_learner()
     _, noise = m.experiment.episodes(torch.arange(400), spread=False)  # (S, B, substeps, w)
