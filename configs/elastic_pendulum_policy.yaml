@@ -2,14 +2,18 @@
 # π_θ(x) (tanh MLP 64-64, scaled into the torque box) gives u_ref and is trained jointly with every gain of
 # the layer, from the hand-set gains of the comparison (γ = α = υ = β = 1, d = 1, `lyapunov_fallback:
 # reference`: off the Lyapunov domain the QP stays closest to the policy's torque). Trained on a 10 s horizon
-# (the held-out metrics fit prints are at 10 s; the comparison suite measures the layer at the paper's 60 s).
-# `python train.py fit --config configs/elastic_pendulum_policy.yaml` (21 minutes on 2 CPU cores; it exports
-# its best validation step, 20). The policy reaches the goal's neighbourhood but oscillates about it rather than
-# coming to rest there (docs/devnotes/closed_loop.md §8).
+# (the held-out metrics fit prints are at 10 s; the comparison suite measures the layer at the paper's 60 s):
+# 30 Adam steps of 64 episodes, both rates on a cosine schedule to 10 %, the loss term `rate` on the final
+# link rates, validation on 256 held-out episodes every 5 steps.
+# `python train.py fit --config configs/elastic_pendulum_policy.yaml` (about 26 minutes on one core of a
+# 2-core CPU; it exports its best validation step, 20: 998/1000 held-out goals at 10 s, 1000/1000 at 60 s,
+# 0 violations). The validation goal rate peaks at step 20 (256/256) and then falls (206/256 at step 25,
+# 4/256 at step 30): the policy drifts to a faster, oscillating swing that the loss prefers and the goal's
+# rate tolerance does not accept (docs/devnotes/closed_loop.md §12).
 seed_everything: 0
 trainer:
   max_steps: 30
-  val_check_interval: 10
+  val_check_interval: 5
   check_val_every_n_epoch: null
   num_sanity_val_steps: 0
   log_every_n_steps: 1
@@ -46,11 +50,14 @@ model:
   T: 10.0
   policy: {hidden: [64, 64]}
   policy_lr: 0.003
+  lr_schedule: cosine
+  lr_final: 0.1
+  loss: {rate: 1.0}
   dt: 0.01
   state_grad_clip: 0.8  # ‖∂ℓ_b/∂x_k‖ ≤ c per trajectory, any batch size (hdsc_torch.sim.Backprop)
   checkpoint_every: 500
 data:
-  batch_size: 8
-  train_episodes: 40
-  val_episodes: 16
+  batch_size: 64
+  train_episodes: 640
+  val_episodes: 256
   test_episodes: 1000
