@@ -424,7 +424,8 @@ class SafetyLearner(pl.LightningModule):
             groups.append({"params": list(self.layer.parameters()), "lr": self.lr})
         if self.policy is not None:
             groups.append({"params": list(self.policy.parameters()), "lr": self.policy_lr})
-        check_lr_schedule(self.lr_schedule, self.trainer.max_steps)
+        if self.lr_schedule != "constant":  # a constant rate needs no trainer (the optimizer alone)
+            check_lr_schedule(self.lr_schedule, self.trainer.max_steps)
         return torch.optim.Adam(groups)
 
     def _set_rates(self) -> dict[str, float]:
