@@ -28,7 +28,9 @@ if TYPE_CHECKING:
 __all__ = [
     "BEFORE_AFTER_COLUMNS",
     "Column",
+    "LearningSummary",
     "before_after_table",
+    "learning_summary",
     "learning_table",
     "scalars",
     "summary",

@@ -164,8 +164,8 @@ class SafetyLearner(pl.LightningModule):
         lr, policy_lr: Adam learning rates of the gains and of the policy (the initial ones with a schedule).
         lr_schedule: "constant" (default), or "cosine": both rates fall as
             lr_k = lr · (f + (1 − f)·½(1 + cos(π k / N))) over the N = `trainer.max_steps` steps taken
-            (skipped steps do not advance it), f = `lr_final`, so that the late steps refine instead of
-            undoing what the early ones learned (a constant rate made mode (b) peak and then decay).
+            (skipped steps do not advance it), f = `lr_final`: smaller late steps. It did not by itself stop
+            mode (b)'s late fall on the pendulum (docs/devnotes/closed_loop.md §12).
         lr_final: f, the fraction of each rate left at the last step of the cosine schedule, in [0, 1].
         grad_clip: the gradient-norm clip.
         checkpoint_every: periods per checkpointed window of the rollout (memory ∝ one window); None keeps
