@@ -68,6 +68,7 @@ TRAINING_KEYS = frozenset(
     {
         "train_layer",
         "loss",
+        "goal_window",
         "barrier_margin",
         "lr",
         "policy_lr",

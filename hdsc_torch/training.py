@@ -12,9 +12,9 @@ ids are fixed, held out, and start from x0 exactly.
 
 | term | value | default weight |
 |---|---|---|
-| `goal` | d(x_S)/d₀, the final distance | 1 |
+| `goal` | d(x_S)/d₀, the final distance (with `goal_window` w > 0: its mean over the last w s) | 1 |
 | `goal_integral` | (1/S) Σ_k d(x_k)/d₀, its time integral over T | 1 |
-| `rate` | ρ(x_S)/d₀, ρ = (tol/rate_tol)‖x_R‖ the final rates (0 without `rate_dims`) | 0 |
+| `rate` | ρ(x_S)/d₀, ρ = (tol/rate_tol)‖x_R‖ the final rates (0 without `rate_dims`; w as `goal`) | 0 |
 | `effort` | (1/S) Σ_k ‖u_k ⊘ ū‖², ū the half-width of the box | 0.01 |
 | `barrier` | Σ_j relu(m − softmin_k h_j(x_k)) / m, softmin at temperature m/4 | 100 |
 | `elastic` | (1/S) Σ_k Σ_j the normalised violation of hard row j (elastic solves) | 100 |
@@ -30,6 +30,11 @@ tolerance, so that a rate of `rate_tolerance` counts as much as a distance of `t
 default (weight 0) and asks, where weighted, for arriving at rest rather than passing through. It is
 taken at the final state only: its time integral would be the length of the path, and penalise the
 swing itself (with it, the pendulum's policy learned to stop short of the goal).
+
+`goal_window` w > 0 takes `goal` and `rate` as means over the states x_k at t_k ∈ [T − w, T] (the last
+round(w/dt) periods and x_S) instead of at x_S alone: they then ask the closed loop to *stay* at the goal
+over the end of the horizon, not to be passing through it at T, and the derivative of a mean over a window
+does not swing with the phase of a trajectory that circles the goal as that of x_S does.
 
 Safety terms (h, the elastic violations, the broken levels) dominate the task terms; they are put on h and
 ψ, never on γ/ψ, whose gradient blows up at the boundary. The gains stay positive through their log
@@ -160,6 +165,8 @@ class SafetyLearner(pl.LightningModule):
         policy: `{hidden: [sizes]}` for a trained policy network giving u_ref (mode b), or None.
         train_layer: learn the layer's gains (False: a frozen layer, with a policy).
         loss: weights of the loss terms, overriding `LOSS_WEIGHTS` key by key.
+        goal_window: w (s) in [0, T]: the `goal` and `rate` terms are means over the last w seconds of the
+            horizon (module docstring); 0 (default): at the final state alone.
         barrier_margin: m, the margin of the soft minimum of h in the `barrier` term.
         lr, policy_lr: Adam learning rates of the gains and of the policy (the initial ones with a schedule).
         lr_schedule: "constant" (default), or "cosine": both rates fall as
@@ -202,6 +209,7 @@ class SafetyLearner(pl.LightningModule):
         policy: dict[str, Any] | None = None,
         train_layer: bool = True,
         loss: dict[str, float] | None = None,
+        goal_window: float = 0.0,
         barrier_margin: float = 0.1,
         lr: float = 0.05,
         policy_lr: float = 1e-3,
@@ -264,6 +272,18 @@ class SafetyLearner(pl.LightningModule):
         self.train_layer = bool(train_layer)
         self.layer.requires_grad_(self.train_layer)
         self.weights = loss_weights(loss)
+        horizon = self.experiment.T
+        if (
+            isinstance(goal_window, bool)
+            or not isinstance(goal_window, int | float)
+            or not 0 <= goal_window <= horizon
+        ):
+            raise ConfigError(
+                f"model.goal_window must be a float in [0, model.T = {horizon:g}] (s), got {goal_window!r}"
+            )
+        #: the states x_k, k ≥ S − W, over which `goal` and `rate` are taken (W periods before x_S)
+        self.goal_window = float(goal_window)
+        self._window_periods = round(self.goal_window / self.experiment.dt)
         self.barrier_margin = check_positive("model.barrier_margin", barrier_margin)
         self.lr, self.policy_lr = check_positive("model.lr", lr), check_positive("model.policy_lr", policy_lr)
         check_option("model.lr_schedule", lr_schedule, LRSchedule)
@@ -313,6 +333,7 @@ class SafetyLearner(pl.LightningModule):
         """The documented loss terms (scalars) and their weighted sum `total`."""
         d = self.experiment.goal.distance(traj.x)  # (S + 1, B)
         d0 = d[0].clamp_min(1e-6)
+        end = -1 - min(self._window_periods, d.shape[0] - 1)  # x_k for k ≥ S − W: the goal window
         radius = torch.where(
             torch.isfinite(self.layer.u_lo) & torch.isfinite(self.layer.u_hi),
             (self.layer.u_hi - self.layer.u_lo) / 2,
@@ -320,7 +341,7 @@ class SafetyLearner(pl.LightningModule):
         )
         m, tau = self.barrier_margin, self.barrier_margin / 4
         terms = {
-            "goal": (d[-1] / d0).mean(),
+            "goal": (d[end:] / d0).mean(),
             "goal_integral": (d[1:] / d0).mean(),
             "rate": traj.x.new_zeros(()),
             "effort": ((traj.u / radius) ** 2).sum(dim=2).mean(),
@@ -333,8 +354,8 @@ class SafetyLearner(pl.LightningModule):
         if goal.rate_dims:
             assert goal.rate_tolerance is not None
             rho = (goal.tolerance / goal.rate_tolerance) * torch.linalg.vector_norm(
-                traj.x[-1][:, list(goal.rate_dims)], dim=1
-            )  # (B,)
+                traj.x[end:][..., list(goal.rate_dims)], dim=-1
+            )  # (W + 1, B)
             terms["rate"] = (rho / d0).mean()
         if traj.h.shape[2]:
             soft_min = -tau * torch.logsumexp(-traj.h / tau, dim=0)  # (B, K)

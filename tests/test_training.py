@@ -154,6 +154,34 @@ def test_rate_term_measures_the_goal_rates_in_units_of_its_tolerance():
     assert float(chain_learner().loss_terms(traj)["rate"]) == 0.0
 
 
+def test_goal_window_takes_goal_and_rate_as_means_over_the_end_of_the_horizon():
+    """With `goal_window` w, `goal` and `rate` are the means of d(x_k)/d₀ and ρ(x_k)/d₀ over the states at
+    t_k ≥ T − w (x_S and the round(w/dt) before it); w = 0 is the final state alone, as without the key; the
+    other terms are unchanged."""
+    task = {"target": [0.8], "dims": [0], "tolerance": 0.05, "rate_dims": [1], "rate_tolerance": 0.2}
+    final = chain_learner(task=task)
+    traj = final.rollout(torch.arange(3), False, None)
+    S = traj.x.shape[0] - 1
+    d0 = (traj.x[0, :, 0] - 0.8).abs()
+    for w in (0.0, 0.05, 0.3, final.experiment.T):
+        m = chain_learner(task=task, goal_window=w)
+        terms = m.loss_terms(traj)
+        k0 = S - round(w / m.experiment.dt)
+        assert 0 <= k0 <= S
+        x = traj.x[k0:]  # (S − k0 + 1, B, n): t_k ≥ T − w
+        goal = ((x[..., 0] - 0.8).abs() / d0).mean()
+        rate = ((0.05 / 0.2) * x[..., 1].abs() / d0).mean()
+        assert float(terms["goal"]) == pytest.approx(float(goal), rel=1e-12), w
+        assert float(terms["rate"]) == pytest.approx(float(rate), rel=1e-12), w
+        for key in ("goal_integral", "effort", "elastic", "recovery", "slack"):
+            assert float(terms[key]) == float(final.loss_terms(traj)[key]), (w, key)
+    plain = final.loss_terms(traj)
+    zero = chain_learner(task=task, goal_window=0.0).loss_terms(traj)
+    assert float(zero["goal"]) == float(plain["goal"]) and float(zero["rate"]) == float(plain["rate"])
+    longer = chain_learner(task=task, goal_window=0.3).loss_terms(traj)
+    assert float(longer["goal"]) != float(plain["goal"])  # the window is exercised
+
+
 def test_rollout_noise_increments_have_variance_sigma2_dt():
     m = chain_learner()
     _, noise = m.experiment.episodes(torch.arange(400), spread=False)  # (S, B, substeps, w)
