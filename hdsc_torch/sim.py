@@ -258,18 +258,35 @@ def _period(controller, system, integrator, dt, x, alive, dW) -> dict[str, torch
 
 
 _COMPILED: list = []
+#: the qualified name under which inductor's caches look up torch.cond (`HigherOrderOperator.cacheable`)
+_COND = "torch.ops.higher_order.cond"
 
 
 def _compiled_period():
     """`_period` through `torch.compile` (one program per batch shape, gradient mode and controller).
 
     `fullgraph`: a graph break is an error, never a silent eager stretch. The number of programs dynamo
-    keeps per code object is raised to 64, since every layer (every test, every config) is a new entry."""
+    keeps per code object is raised to 64, since every layer (every test, every config) is a new entry.
+
+    The period's `torch.cond` is marked cacheable for inductor's on-disk caches (FX graph and AOT
+    autograd): torch 2.13 bypasses both for any graph holding a higher-order operator unless it is named
+    in `torch._inductor.config.unsafe_marked_cacheable_functions`, and every process would then compile
+    the period from nothing (about 2.5 minutes for the pendulum's forward and backward on the 2-core CPU,
+    against 18 s read back from the cache; docs/devnotes/closed_loop.md §10). A cond is cacheable when its
+    branches are (pytorch/pytorch#135877): here they are graph modules, hashed into the key with the rest
+    of the graph, and the key holds torch's version. tests/test_compiled.py holds a program read back
+    from the cache, in a second process, to the eager rollout."""
     if not _COMPILED:
         config = torch._dynamo.config
         for name in ("recompile_limit", "cache_size_limit"):
             if hasattr(config, name) and getattr(config, name) < 64:
                 setattr(config, name, 64)
+        from torch._inductor import config as inductor
+
+        inductor.unsafe_marked_cacheable_functions = {
+            _COND: torch.__version__,
+            **inductor.unsafe_marked_cacheable_functions,
+        }
         _COMPILED.append(torch.compile(_period, dynamic=False, fullgraph=True))
     return _COMPILED[0]
 

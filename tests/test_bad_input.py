@@ -56,6 +56,8 @@ def assert_nothing_trained(root: Path) -> None:
     assert not written, written
 
 
+_WINDOW = r"model\.goal_window must be a float in \[0, model\.T = 1\] \(s\), got "
+
 # -- train.py fit on the smoke config with one bad option: (option, value, the message must match) --------
 FIT = [
     ("--model.loss", "{goal: .nan}", r"model\.loss\.goal must be a finite float >= 0, got nan"),
@@ -69,9 +71,9 @@ FIT = [
     ("--model.lr_schedule", "linear", r"model\.lr_schedule"),
     ("--model.lr_final", "1.5", r"model\.lr_final must be a float in \[0, 1\], got 1\.5"),
     ("--model.lr_final", ".nan", r"model\.lr_final must be a float in \[0, 1\], got nan"),
-    ("--model.goal_window", "-1", r"model\.goal_window must be a float in \[0, model\.T = \S+\] \(s\), got -1"),
-    ("--model.goal_window", "1e3", r"model\.goal_window must be a float in \[0, model\.T = \S+\] \(s\), got 1000"),
-    ("--model.goal_window", ".nan", r"model\.goal_window must be a float in \[0, model\.T = \S+\] \(s\), got nan"),
+    ("--model.goal_window", "-1", _WINDOW + r"-1"),
+    ("--model.goal_window", "1e3", _WINDOW + r"1000"),
+    ("--model.goal_window", ".nan", _WINDOW + r"nan"),
     ("--model.grad_clip", "0", r"model\.grad_clip must be a finite float > 0"),
     ("--model.barrier_margin", "-0.1", r"model\.barrier_margin must be a finite float > 0"),
     ("--model.state_grad_clip", "-1", r"model\.state_grad_clip must be a finite float > 0"),

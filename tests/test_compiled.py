@@ -92,9 +92,11 @@ def test_pendulum_compiled_equals_eager():
     _agree(m, torch.arange(4), 10, inference=False)
 
 
-def test_custom_system_compiled_equals_eager_through_every_branch():
+def _custom_run(compiled: bool):
     """A user's system (tests/systems_for_tests.py), with bounds so tight that the hard QP is infeasible in
-    some periods: the elastic branch, compiled on first use, against the eager re-solve."""
+    some periods, rolled out over 40 periods with gradients: the rollout and the gradients of a loss with
+    respect to x0 and every parameter. Built from nothing at every call (fixed x0 and noise), so that
+    another process can run the same case."""
     from systems_for_tests import NoisySingleIntegrator2
 
     from hdsc_torch.functions import Ball, QuadraticLyapunov
@@ -109,34 +111,72 @@ def test_custom_system_compiled_equals_eager_through_every_branch():
     x0 = torch.tensor([[0.3, -1.0], [0.2, -0.8], [0.0, 0.05], [-0.1, 0.0]], dtype=D)
     noise = torch.randn(40, 4, 1, 2, dtype=D, generator=torch.Generator().manual_seed(3)) * 0.1
     assert layer.prepare_traced(x0)
+    x = x0.clone().requires_grad_(True)
+    controller = layer.solve_traced if compiled else layer.solve
+    roll = simulate(
+        system,
+        controller,
+        x,
+        0.4,
+        0.01,
+        [barrier.function],
+        noise=noise,
+        gradients=Backprop(),
+        compile=compiled,
+    )
+    (roll.x.pow(2).sum() + roll.elastic.sum() + roll.u.sum()).backward()
+    return roll, [x.grad.clone()] + [p.grad.clone() for p in layer.parameters() if p.grad is not None]
 
-    def run(compiled: bool):
-        layer.zero_grad()
-        x = x0.clone().requires_grad_(True)
-        controller = layer.solve_traced if compiled else layer.solve
-        roll = simulate(
-            system,
-            controller,
-            x,
-            0.4,
-            0.01,
-            [barrier.function],
-            noise=noise,
-            gradients=Backprop(),
-            compile=compiled,
-        )
-        (roll.x.pow(2).sum() + roll.elastic.sum() + roll.u.sum()).backward()
-        return roll, [x.grad.clone()] + [p.grad.clone() for p in layer.parameters() if p.grad is not None]
 
-    eager, g_eager = run(False)
-    comp, g_comp = run(True)
+#: a second process: the custom case compiled again, with inductor's cache counters
+_FROM_CACHE = """
+import sys, torch
+from torch._dynamo.utils import counters
+import test_compiled
+roll, grads = test_compiled._custom_run(True)
+torch.save({"x": roll.x.detach(), "u": roll.u.detach(), "flags": roll.flags, "grads": grads,
+            "counters": {k: dict(v) for k, v in counters.items()}}, sys.argv[1])
+"""
+
+
+def test_custom_system_compiled_equals_eager_through_every_branch(tmp_path):
+    """The user's system through the elastic branch (compiled with the rest of the period) against the
+    eager re-solve; then a second process compiles the same period again, reads it back from inductor's
+    on-disk caches (FX graph and AOT autograd, `hdsc_torch.sim`: the period's torch.cond is marked
+    cacheable), and must agree with the eager rollout as closely."""
+    import os
+    import subprocess
+    import sys
+
+    from torch._inductor.runtime.cache_dir_utils import cache_dir
+
+    eager, g_eager = _custom_run(False)
+    comp, g_comp = _custom_run(True)
     assert not bool(eager.flags["feasible"].all()), "the case must reach the elastic branch"
-    assert _close(comp.x.detach(), eager.x.detach()) <= TOL
-    assert _close(comp.u.detach(), eager.u.detach()) <= TOL
-    assert all(torch.equal(comp.flags[k], eager.flags[k]) for k in eager.flags)
-    assert len(g_eager) == len(g_comp) > 1
-    for a, b in zip(g_comp, g_eager, strict=True):
-        assert _close(a, b) <= TOL
+
+    def agree(x, u, flags, grads):
+        assert _close(x, eager.x.detach()) <= TOL
+        assert _close(u, eager.u.detach()) <= TOL
+        assert all(torch.equal(flags[k], eager.flags[k]) for k in eager.flags)
+        assert len(g_eager) == len(grads) > 1
+        for a, b in zip(grads, g_eager, strict=True):
+            assert _close(a, b) <= TOL
+
+    agree(comp.x.detach(), comp.u.detach(), comp.flags, g_comp)
+    out = tmp_path / "from_cache.pt"
+    subprocess.run(
+        [sys.executable, "-c", _FROM_CACHE, str(out)],
+        cwd=Path(__file__).parent,
+        env={**os.environ, "TORCHINDUCTOR_CACHE_DIR": cache_dir()},
+        check=True,
+        timeout=600,
+    )
+    saved = torch.load(out)
+    inductor, aot = saved["counters"].get("inductor", {}), saved["counters"].get("aot_autograd", {})
+    assert inductor.get("fxgraph_cache_hit", 0) >= 1, inductor
+    assert inductor.get("fxgraph_cache_bypass", 0) == inductor.get("fxgraph_cache_miss", 0) == 0, inductor
+    assert aot.get("autograd_cache_hit", 0) >= 1 and not aot.get("autograd_cache_bypass", 0), aot
+    agree(saved["x"], saved["u"], saved["flags"], saved["grads"])
 
 
 def test_prepare_traced_refuses_what_cannot_be_compiled():
