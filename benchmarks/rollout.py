@@ -9,7 +9,8 @@
    at each batch size of `--batches` and the elastic pendulum (configs/elastic_pendulum.yaml, batch 32, 4 RK4
    sub-steps per period); eager (`compile: false`) next to compiled (`compile: true`, `hdsc_torch.sim`,
    compiled periods), the ratio, and the compile time of each program (the first call's wall time less
-   its periods at the measured rate; inductor's on-disk cache makes a second process's compile shorter).
+   its periods at the measured rate), with the graphs inductor's on-disk cache gave back and those it
+   compiled: a second run of this script reads every program back, `hdsc_torch.sim`).
 2. **Where an eager forward period's time goes**: the share of the forward time spent in the towers
    (`SafetyLayer._rows`), the QP (`SafetyLayer._solve_qp`, elastic re-solves included), the integrator
    (`Integrator.step`) and the rest (target, masks, bookkeeping), car, batch 256, without gradients.
@@ -33,6 +34,7 @@ import time
 from pathlib import Path
 
 import torch
+from torch._dynamo.utils import counters
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # runs from a checkout without installing
 
@@ -191,8 +193,9 @@ def main() -> None:
     car, pend = learner("car_three_obstacles", args.device), learner("elastic_pendulum", args.device)
     print("## The period, eager against compiled (ms per control period)\n")
     print(
-        "| system | batch | gradients | eager | compiled | eager / compiled | compile (s) |\n"
-        "|---|---|---|---|---|---|---|"
+        "| system | batch | gradients | eager | compiled | eager / compiled | compile (s) "
+        "| inductor's cache |\n"
+        "|---|---|---|---|---|---|---|---|"
     )
     cases = [("car, 3 obstacles", car, b, args.periods) for b in args.batches]
     cases.append(("pendulum", pend, 32, max(10, args.periods // 2)))
@@ -201,11 +204,16 @@ def main() -> None:
     for name, m, batch, periods in cases:
         for grad in (False, True):
             eager, _ = period_times(m, batch, periods, grad, compiled=False)
+            before = dict(counters["inductor"])
             comp, seconds = period_times(m, batch, periods, grad, compiled=True)
+            cache = {
+                k: counters["inductor"][k] - before.get(k, 0)
+                for k in ("fxgraph_cache_hit", "fxgraph_cache_miss")
+            }
             label = "fwd+bwd" if grad else "fwd"
             print(
                 f"| {name} | {batch} | {label} | {eager:.2f} | {comp:.2f} | {eager / comp:.1f} "
-                f"| {seconds:.0f} |"
+                f"| {seconds:.0f} | {cache['fxgraph_cache_hit']} hit, {cache['fxgraph_cache_miss']} missed |"
             )
     if args.device != "cpu":
         return

@@ -768,12 +768,16 @@ class EpisodeBatches:
         return padded[: self.per_rank * self.world_size][self.rank :: self.world_size]
 
     def __iter__(self):
+        # An epoch whose last batch was taken is over when the next one starts, whether or not the caller
+        # ran the generator to its end: Lightning stops after len(self) batches without exhausting it, and
+        # rolling over only at exhaustion made every second epoch empty.
+        if self.position >= len(self):
+            self.epoch, self.position = self.epoch + 1, 0
         share = self._share(self.epoch)
         while self.position < len(self):
             k = self.position
             self.position += 1
             yield share[k * self.batch_size : (k + 1) * self.batch_size]
-        self.epoch, self.position = self.epoch + 1, 0
 
     def state_dict(self) -> dict[str, int]:
         return {"epoch": self.epoch, "position": self.position}

@@ -182,6 +182,31 @@ def test_goal_window_takes_goal_and_rate_as_means_over_the_end_of_the_horizon():
     assert float(longer["goal"]) != float(plain["goal"])  # the window is exercised
 
 
+def test_episode_batches_give_every_epoch_whole_however_they_are_iterated():
+    """Epoch e of `EpisodeBatches` is a permutation of the N ids in ⌈N/B⌉ batches, whether the caller runs
+    each epoch's iterator to its end or takes exactly len() batches and stops (as Lightning does): no epoch
+    is empty, and both orders are the same. A state saved mid-epoch resumes at the next batch."""
+    from itertools import islice
+
+    from hdsc_torch.training import EpisodeBatches
+
+    N, B = 10, 4
+    exhausted, taken = EpisodeBatches(N, B, seed=0), EpisodeBatches(N, B, seed=0)
+    for epoch in range(3):
+        full = list(exhausted)
+        some = list(islice(iter(taken), len(taken)))
+        assert len(full) == len(some) == 3, epoch
+        assert all(torch.equal(a, b) for a, b in zip(full, some, strict=True)), epoch
+        assert sorted(torch.cat(full).tolist()) == list(range(N)), epoch
+    assert not torch.equal(torch.cat(list(EpisodeBatches(N, B, 0))), torch.cat(full))  # epochs differ
+    resumed, reference = EpisodeBatches(N, B, seed=0), EpisodeBatches(N, B, seed=0)
+    next(iter(resumed))
+    state = resumed.state_dict()
+    fresh = EpisodeBatches(N, B, seed=0)
+    fresh.load_state_dict(state)
+    assert all(torch.equal(a, b) for a, b in zip(list(fresh), list(reference)[1:], strict=True))
+
+
 def test_rollout_noise_increments_have_variance_sigma2_dt():
     m = chain_learner()
     _, noise = m.experiment.episodes(torch.arange(400), spread=False)  # (S, B, substeps, w)
