@@ -3,13 +3,12 @@
 # the layer, from the hand-set gains of the comparison (γ = α = υ = β = 1, d = 1, `lyapunov_fallback:
 # reference`: off the Lyapunov domain the QP stays closest to the policy's torque). Trained on a 10 s horizon
 # (the held-out metrics fit prints are at 10 s; the comparison suite measures the layer at the paper's 60 s):
-# 30 Adam steps of 64 episodes, both rates on a cosine schedule to 10 %, the loss term `rate` on the final
-# link rates, validation on 256 held-out episodes every 5 steps.
-# `python train.py fit --config configs/elastic_pendulum_policy.yaml` (about 26 minutes on one core of a
-# 2-core CPU; it exports its best validation step, 20: 998/1000 held-out goals at 10 s, 1000/1000 at 60 s,
-# 0 violations). The validation goal rate peaks at step 20 (256/256) and then falls (206/256 at step 25,
-# 4/256 at step 30): the policy drifts to a faster, oscillating swing that the loss prefers and the goal's
-# rate tolerance does not accept (docs/devnotes/closed_loop.md §12).
+# 30 Adam steps of 64 episodes, both rates on a cosine schedule to 10 %, the goal and rate terms as means
+# over the last 2 s (`goal_window`: stay at the goal, not pass through it at T), validation on 256
+# held-out episodes every 5 steps.
+# `python train.py fit --config configs/elastic_pendulum_policy.yaml` (about 30 minutes on one core of a
+# 2-core CPU; validation goal rates 53.5, 94.9, 88.3, 97.3, 100, 100 % at steps 5 … 30, no fall after the
+# best; it exports step 30: 998/1000 held-out goals at 10 s, docs/devnotes/closed_loop.md §13).
 seed_everything: 0
 trainer:
   max_steps: 30
@@ -53,6 +52,7 @@ model:
   lr_schedule: cosine
   lr_final: 0.1
   loss: {rate: 1.0}
+  goal_window: 2.0  # goal and rate as means over the last 2 s of the horizon
   dt: 0.01
   state_grad_clip: 0.8  # ‖∂ℓ_b/∂x_k‖ ≤ c per trajectory, any batch size (hdsc_torch.sim.Backprop)
   checkpoint_every: 500
