@@ -272,7 +272,7 @@ def _compiled_period():
     autograd): torch 2.13 bypasses both for any graph holding a higher-order operator unless it is named
     in `torch._inductor.config.unsafe_marked_cacheable_functions`, and every process would then compile
     the period from nothing (about 2.5 minutes for the pendulum's forward and backward on the 2-core CPU,
-    against 18 s read back from the cache; docs/devnotes/closed_loop.md §10). A cond is cacheable when its
+    against 18 s read back from the cache; docs/devnotes/closed_loop.md §13). A cond is cacheable when its
     branches are (pytorch/pytorch#135877): here they are graph modules, hashed into the key with the rest
     of the graph, and the key holds torch's version. tests/test_compiled.py holds a program read back
     from the cache, in a second process, to the eager rollout."""
