@@ -10,7 +10,7 @@
    sub-steps per period); eager (`compile: false`) next to compiled (`compile: true`, `hdsc_torch.sim`,
    compiled periods), the ratio, and the compile time of each program (the first call's wall time less
    its periods at the measured rate), with the graphs inductor's on-disk cache gave back and those it
-   compiled: a second run of this script reads every program back, `hdsc_torch.sim`).
+   compiled (a second run of this script reads every program back: `hdsc_torch.sim`).
 2. **Where an eager forward period's time goes**: the share of the forward time spent in the towers
    (`SafetyLayer._rows`), the QP (`SafetyLayer._solve_qp`, elastic re-solves included), the integrator
    (`Integrator.step`) and the rest (target, masks, bookkeeping), car, batch 256, without gradients.

@@ -359,6 +359,14 @@ def check_positive(key: str, value: Any) -> float:
     return float(value)
 
 
+def check_interval(key: str, value: Any, low: float, high: float, bounds: str | None = None) -> float:
+    """`value` as a float in [low, high], or a ValueError naming `key` and the interval (`bounds`, if given,
+    is how the message writes it, e.g. "[0, model.T = 10] (s)")."""
+    if isinstance(value, bool) or not isinstance(value, int | float) or not low <= value <= high:
+        raise ConfigError(f"{key} must be a float in {bounds or f'[{low:g}, {high:g}]'}, got {value!r}")
+    return float(value)
+
+
 def check_count(key: str, value: Any, minimum: int = 1) -> int:
     """`value` as an int ≥ `minimum`, or a ValueError naming `key`."""
     if isinstance(value, bool) or not isinstance(value, int) or value < minimum:

@@ -60,7 +60,7 @@ import torch
 from pytorch_lightning.callbacks import Checkpoint
 from pytorch_lightning.plugins.io import TorchCheckpointIO
 
-from hdsc_torch._config import ConfigError, check_count, check_option, check_positive
+from hdsc_torch._config import ConfigError, check_count, check_interval, check_option, check_positive
 from hdsc_torch._io import write_atomic, write_text_atomic
 from hdsc_torch.experiment import TEST_EPISODES, TRAINING_KEYS, VAL_EPISODES, Experiment, merge_rollouts
 from hdsc_torch.margin import NoiseMargin
@@ -272,25 +272,15 @@ class SafetyLearner(pl.LightningModule):
         self.train_layer = bool(train_layer)
         self.layer.requires_grad_(self.train_layer)
         self.weights = loss_weights(loss)
-        horizon = self.experiment.T
-        if (
-            isinstance(goal_window, bool)
-            or not isinstance(goal_window, int | float)
-            or not 0 <= goal_window <= horizon
-        ):
-            raise ConfigError(
-                f"model.goal_window must be a float in [0, model.T = {horizon:g}] (s), got {goal_window!r}"
-            )
-        #: the states x_k, k ≥ S − W, over which `goal` and `rate` are taken (W periods before x_S)
-        self.goal_window = float(goal_window)
+        T = self.experiment.T
+        self.goal_window = check_interval("model.goal_window", goal_window, 0, T, f"[0, model.T = {T:g}] (s)")
+        #: W: `goal` and `rate` are taken over the states x_k, k ≥ S − W
         self._window_periods = round(self.goal_window / self.experiment.dt)
         self.barrier_margin = check_positive("model.barrier_margin", barrier_margin)
         self.lr, self.policy_lr = check_positive("model.lr", lr), check_positive("model.policy_lr", policy_lr)
         check_option("model.lr_schedule", lr_schedule, LRSchedule)
         self.lr_schedule = lr_schedule
-        if not (isinstance(lr_final, int | float) and not isinstance(lr_final, bool) and 0 <= lr_final <= 1):
-            raise ValueError(f"model.lr_final must be a float in [0, 1], got {lr_final!r}")
-        self.lr_final = float(lr_final)
+        self.lr_final = check_interval("model.lr_final", lr_final, 0, 1)
         self.grad_clip = check_positive("model.grad_clip", grad_clip)
         if checkpoint_every is not None:
             check_count("model.checkpoint_every", checkpoint_every)
