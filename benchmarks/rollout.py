@@ -1,16 +1,18 @@
 """The closed-loop period, eager and compiled, measured side by side in one run (float64).
 
     python benchmarks/rollout.py [--periods 50] [--threads N] [--device cpu|cuda] [--batches 32 256]
-                                 [--memory] [--no-qp]
+                                 [--memory] [--no-qp] [--arm]
 
 1. **The period, eager against compiled**: milliseconds per control period of a training rollout
    (`Experiment.rollout`, `hdsc_torch.sim.simulate`) without gradients (`torch.no_grad`) and with them
    (forward and backward of the training loss), for the three-obstacle car (configs/car_three_obstacles.yaml)
    at each batch size of `--batches` and the elastic pendulum (configs/elastic_pendulum.yaml, batch 32, 4 RK4
-   sub-steps per period); eager (`compile: false`) next to compiled (`compile: true`, `hdsc_torch.sim`,
-   compiled periods), the ratio, and the compile time of each program (the first call's wall time less
-   its periods at the measured rate), with the graphs inductor's on-disk cache gave back and those it
-   compiled (a second run of this script reads every program back: `hdsc_torch.sim`).
+   sub-steps per period), and with `--arm` the coupled elastic arm's mode (b) loop
+   (configs/elastic_arm_policy.yaml: its policy and layer at its training batch, 6 RK4 sub-steps); eager
+   (`compile: false`) next to compiled (`compile: true`, `hdsc_torch.sim`, compiled periods), the ratio, and
+   the compile time of each program (the first call's wall time less its periods at the measured rate), with
+   the graphs inductor's on-disk cache gave back and those it compiled (a second run of this script reads
+   every program back: `hdsc_torch.sim`).
 2. **Where an eager forward period's time goes**: the share of the forward time spent in the towers
    (`SafetyLayer._rows`), the QP (`SafetyLayer._solve_qp`, elastic re-solves included), the integrator
    (`Integrator.step`) and the rest (target, masks, bookkeeping), car, batch 256, without gradients.
@@ -54,6 +56,11 @@ D = torch.float64
 
 def learner(name: str, device: str = "cpu") -> SafetyLearner:
     return SafetyLearner(**load_config(ROOT / "configs" / f"{name}.yaml")["model"]).to(device)
+
+
+def arm_batch() -> int:
+    """The batch of configs/elastic_arm_policy.yaml's training steps."""
+    return int(load_config(ROOT / "configs" / "elastic_arm_policy.yaml")["data"]["batch_size"])
 
 
 def rollout_seconds(m: SafetyLearner, batch: int, periods: int, grad: bool, compiled: bool) -> float:
@@ -182,6 +189,7 @@ def main() -> None:
     ap.add_argument("--memory", action="store_true", help="also measure the peak memory (two 8 s rollouts)")
     ap.add_argument("--no-qp", action="store_true", help="skip the QP comparison on real states")
     ap.add_argument("--no-period", action="store_true", help="skip the period and share tables (QP only)")
+    ap.add_argument("--arm", action="store_true", help="also the elastic arm's mode (b) loop (minutes)")
     ap.add_argument("--memory-child", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.memory_child:
@@ -199,6 +207,9 @@ def main() -> None:
     )
     cases = [("car, 3 obstacles", car, b, args.periods) for b in args.batches]
     cases.append(("pendulum", pend, 32, max(10, args.periods // 2)))
+    if args.arm:
+        arm = learner("elastic_arm_policy", args.device)
+        cases.append(("arm, mode (b)", arm, arm_batch(), max(10, args.periods // 2)))
     if args.no_period:
         cases = []
     for name, m, batch, periods in cases:

@@ -2,12 +2,15 @@
 # scaled into the torque box) gives u_ref and is trained jointly with every gain of the layer, from the
 # hand-set gains of the comparison (γ = α = υ = β = 1, d = 1, `lyapunov_fallback: reference`), on a 10 s
 # horizon (the held-out metrics fit prints are at 10 s; the comparison suite measures it at 20 s).
-# `python train.py fit --config configs/elastic_arm_policy.yaml` (40 minutes on 2 CPU cores, about 70 s per
-# step; it exported its best validation step, 20: 236/1000 held-out goals at 10 s, docs/devnotes/closed_loop.md §9).
+# The pendulum's recipe (64 episodes per step, a cosine schedule, the goal and rate terms over the last 2 s)
+# on the compiled period, which costs a sixth of the eager one here. `python train.py fit --config
+# configs/elastic_arm_policy.yaml`: 59 minutes on one thread beside another fit (about 50 s per step, the
+# first minutes compiling); it exported step 60: 1000/1000 held-out goals at 10 s, 1000/1000 at the goal at
+# T, 0 violations (docs/devnotes/closed_loop.md §14; the 8-episode recipe before it: 236/1000, §9).
 seed_everything: 0
 trainer:
-  max_steps: 30
-  val_check_interval: 10
+  max_steps: 60
+  val_check_interval: 5
   check_val_every_n_epoch: null
   num_sanity_val_steps: 0
   log_every_n_steps: 1
@@ -44,11 +47,16 @@ model:
   T: 10.0
   policy: {hidden: [64, 64]}
   policy_lr: 0.003
+  lr_schedule: cosine
+  lr_final: 0.1
+  loss: {rate: 1.0}
+  goal_window: 2.0  # goal and rate as means over the last 2 s of the horizon
   dt: 0.01
   state_grad_clip: 0.8  # ‖∂ℓ_b/∂x_k‖ ≤ c per trajectory, any batch size (hdsc_torch.sim.Backprop)
   checkpoint_every: 500
+  compile: true  # each period one compiled program (hdsc_torch.sim): about 6× faster here, after minutes of compiling
 data:
-  batch_size: 8
-  train_episodes: 40
-  val_episodes: 16
+  batch_size: 64
+  train_episodes: 640
+  val_episodes: 250
   test_episodes: 1000
