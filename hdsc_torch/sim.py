@@ -17,7 +17,7 @@ batch every period, frozen trajectories included (no host synchronisation to com
 controls are recorded as 0.
 
 **Compiled periods.** With `compile=True` one period — the controller (towers → rows → QP), the control
-mask and the integrator — runs as a program compiled by `torch.compile` for the batch's shape, forward and
+mask, the integrator and the barrier values at the new state — runs as a program compiled by `torch.compile` for the batch's shape, forward and
 backward. Its controller must be traceable (`SafetyLayer.solve_traced`: the active sets come from a
 candidate list fixed by the rows' structure, and nothing waits on the host). The eager path stays the
 reference; the tests hold the two to 1e−12 in states and gradients. What is rare in a closed loop — some
@@ -235,16 +235,21 @@ def simulate(
     return record.rollout(dt, integrator, bridge=gradients is None)
 
 
-def _period(controller, system, integrator, dt, x, alive, dW) -> dict[str, torch.Tensor]:
-    """One control period of every trajectory (differentiable): the control at x and the state after the
-    period (frozen where not alive or not finite), with the controller's flags and rows when it returns
-    a `SafetyResult`. Only tensors in and out, so that `torch.compile` can take it whole."""
+def _period(controller, system, integrator, dt, barriers, x, alive, dW) -> dict[str, torch.Tensor]:
+    """One control period of every trajectory (differentiable): the control at x, the state after the
+    period (frozen where not alive or not finite), the barrier values h_j there (B, K) and who is still
+    alive after it (`alive_next`: alive, finite, and h_j > 0 for every j), with the controller's flags and
+    rows when it returns a `SafetyResult`. Only tensors in and out, so that `torch.compile` can take it
+    whole, the barrier functions included (nothing of a period is left to run eagerly around it)."""
     res = controller(x)
     u = res.u if isinstance(res, SafetyResult) else res
     u = torch.where(alive[:, None], u.to(x.dtype), torch.zeros((), dtype=x.dtype, device=x.device))
     x_next = integrator.step(system, x, u, dt, dW)
     finite = torch.isfinite(x_next).all(dim=1)
-    out = {"u": u, "x": torch.where((alive & finite)[:, None], x_next, x), "finite": finite}
+    x_next = torch.where((alive & finite)[:, None], x_next, x)
+    h_next = _barrier_values(barriers, x_next)
+    out = {"u": u, "x": x_next, "finite": finite, "h": h_next}
+    out["alive_next"] = alive & finite & (h_next > 0).all(dim=1)
     if isinstance(res, SafetyResult):
         norm = torch.linalg.vector_norm(torch.cat([res.a[..., None], res.b], dim=-1), dim=-1)
         out["delta"] = torch.where(alive, res.delta, torch.zeros_like(res.delta))
@@ -313,24 +318,22 @@ def _window(
     h_now = _barrier_values(barriers, x)
     for k in range(len(dW)):
         if compiled and not torch.is_grad_enabled():
-            out = period(controller, system, integrator, dt, x, alive, dW[k])
+            out = period(controller, system, integrator, dt, barriers, x, alive, dW[k])
         else:  # the eager towers' reference engine differentiates even without gradients asked for
             with torch.enable_grad():
-                out = period(controller, system, integrator, dt, x, alive, dW[k])
+                out = period(controller, system, integrator, dt, barriers, x, alive, dW[k])
             if not torch.is_grad_enabled():
                 out = {key: v.detach() for key, v in out.items()}
-        x_next = out["x"]
+        x_next, h_next, alive_next = out["x"], out["h"], out.pop("alive_next")
         if state_grad_clip is not None and x_next.requires_grad:
             x_next.register_hook(_clip_rows(state_grad_clip))
-        h_next = _barrier_values(barriers, x_next)
-        out = {**out, "h": h_next, "alive": alive}
+        out["alive"] = alive
         if bridge:
             p = _bridge_probability(barriers, system, x, h_now, h_next, dt)
             out["crossing"] = torch.where((h_now > 0) & (h_next > 0) & alive[:, None], p, torch.zeros_like(p))
         for key, v in out.items():
             acc.setdefault(key, []).append(v)
-        alive = alive & out["finite"] & (h_next > 0).all(dim=1)
-        x, h_now = x_next, h_next
+        x, h_now, alive = x_next, h_next, alive_next
         if bar is not None:
             bar.update(1)
     stacked = {key: torch.stack(v) for key, v in acc.items()}

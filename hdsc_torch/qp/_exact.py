@@ -92,6 +92,7 @@ from ._rowspace import (
     masked_cholesky,
     row_space,
     row_space_unchecked,
+    small_matmul,
     verify,
 )
 
@@ -357,7 +358,7 @@ def _check_chosen(rs: RowSpace, idx: Tensor, lam: Tensor, rtol: float) -> Tensor
     # receives M as a strided view of it fails in torch 2.13)
     real = (idx < k).to(M.dtype).unsqueeze(1)
     cols = M.gather(2, idx.clamp(max=k - 1).unsqueeze(1).expand(B, k, idx.shape[1])) * real  # (B, k, s)
-    slack = r - (cols @ lam.unsqueeze(-1)).squeeze(-1)
+    slack = r - small_matmul(cols, lam.unsqueeze(-1)).squeeze(-1)
     tol = rtol * (rs.z0n.unsqueeze(-1) + rs.habs) + LAMBDA_RTOL * lam.abs().sum(-1, keepdim=True)
     viol = (slack - tol).masked_fill(rs.zero_row, -math.inf)
     return ~(viol > 0).any(-1)
@@ -546,13 +547,13 @@ def _kkt_row_space(p: Problem, Q_inv: Tensor, idx: Tensor, mask: Tensor) -> tupl
     m = mask.to(p.q.dtype)
     GA = p.G.gather(1, idx.unsqueeze(-1).expand(B, s, n)) * m.unsqueeze(-1)  # (B, s, n)
     hA = p.h.gather(1, idx) * m
-    z0 = -(Q_inv @ p.q.unsqueeze(-1)).squeeze(-1)  # (B, n)
-    WA = Q_inv @ GA.mT  # (B, n, s)
-    MA = GA @ WA + torch.diag_embed(1.0 - m)  # (B, s, s)
-    rA = (GA @ z0.unsqueeze(-1)).squeeze(-1) - hA  # (B, s)
+    z0 = -small_matmul(Q_inv, p.q.unsqueeze(-1)).squeeze(-1)  # (B, n)
+    WA = small_matmul(Q_inv, GA.mT)  # (B, n, s)
+    MA = small_matmul(GA, WA) + torch.diag_embed(1.0 - m)  # (B, s, s)
+    rA = small_matmul(GA, z0.unsqueeze(-1)).squeeze(-1) - hA  # (B, s)
     lam, _ = _ldl_solve([[MA[:, i, j] for j in range(s)] for i in range(s)], [rA[:, i] for i in range(s)])
     lam_t = torch.stack(lam, -1) * m
-    z = z0 - (WA @ lam_t.unsqueeze(-1)).squeeze(-1)
+    z = z0 - small_matmul(WA, lam_t.unsqueeze(-1)).squeeze(-1)
     return z, lam_t
 
 

@@ -71,6 +71,14 @@ class RowSpace:
         return RowSpace(*(getattr(self, f.name)[idx] for f in fields(self)))
 
 
+def small_matmul(a: Tensor, b: Tensor) -> Tensor:
+    """`a @ b` for batches of tiny matrices, (…, i, j) @ (…, j, l) → (…, i, l), as a broadcast product and
+    a sum over j. Written out because inductor (CPU) leaves every batched matmul an external call, about
+    35 µs each for 256 products of 3 × 8 matrices and two more in the backward, where this one fuses into
+    the kernels around it. For the compiled period (`solve_fixed`); the eager solvers keep `@`."""
+    return (a.unsqueeze(-1) * b.unsqueeze(-3)).sum(-2)
+
+
 def row_space(p: Problem) -> RowSpace:
     """Factor `Q` (raising a `ValueError` if it is not positive definite) and form the row space."""
     Q = p.Q.detach().to(torch.float64)
@@ -87,10 +95,10 @@ def row_space_unchecked(Q: Tensor, q: Tensor, G: Tensor, h: Tensor, Q_inv: Tenso
     with `Q_inv` (B, n, n) given, no factorisation either (one product)."""
     k = h.shape[1]
     if Q_inv is not None:  # separate products, no slices: inductor's torch.cond wants whole buffers
-        W = Q_inv @ G.mT  # (B, n, k)
-        z0 = -(Q_inv @ q.unsqueeze(-1))  # (B, n, 1)
-        M = G @ W
-        r = (G @ z0).squeeze(-1) - h
+        W = small_matmul(Q_inv, G.mT)  # (B, n, k)
+        z0 = -small_matmul(Q_inv, q.unsqueeze(-1))  # (B, n, 1)
+        M = small_matmul(G, W)
+        r = small_matmul(G, z0).squeeze(-1) - h
     else:
         # one LU solve for Q⁻¹[Gᵀ, q] and one product for G Q⁻¹ [Gᵀ, q] (faster than Cholesky solves for
         # batches of tiny matrices on CPU; backward stable, Q is positive definite)
