@@ -17,8 +17,8 @@ batch every period, frozen trajectories included (no host synchronisation to com
 controls are recorded as 0.
 
 **Compiled periods.** With `compile=True` one period — the controller (towers → rows → QP), the control
-mask, the integrator and the barrier values at the new state — runs as a program compiled by `torch.compile` for the batch's shape, forward and
-backward. Its controller must be traceable (`SafetyLayer.solve_traced`: the active sets come from a
+mask, the integrator and the barrier values at the new state — runs as a program compiled by
+`torch.compile` for the batch's shape, forward and backward. Its controller must be traceable (`SafetyLayer.solve_traced`: the active sets come from a
 candidate list fixed by the rows' structure, and nothing waits on the host). The eager path stays the
 reference; the tests hold the two to 1e−12 in states and gradients. What is rare in a closed loop — some
 sample's active-set candidate fails to verify (the QP's full test, `hdsc_torch.qp._exact.solve_fixed`),
