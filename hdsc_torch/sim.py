@@ -16,16 +16,16 @@ and counted (a diverging integration is reported, never raised mid-batch). The c
 batch every period, frozen trajectories included (no host synchronisation to compact the batch); their
 controls are recorded as 0.
 
-**Compiled periods.** With `compile=True` one period — the controller (towers → rows → QP), the control
-mask, the integrator and the barrier values at the new state — runs as a program compiled by
-`torch.compile` for the batch's shape, forward and backward. Its controller must be traceable (`SafetyLayer.solve_traced`: the active sets come from a
-candidate list fixed by the rows' structure, and nothing waits on the host). The eager path stays the
-reference; the tests hold the two to 1e−12 in states and gradients. What is rare in a closed loop — some
-sample's active-set candidate fails to verify (the QP's full test, `hdsc_torch.qp._exact.solve_fixed`),
-some sample's hard QP is infeasible (the elastic re-solve, `SafetyLayer.solve_traced`) — is a `torch.cond`
-in the same program: no Python branch on data, and the program is compiled whole (`fullgraph`).
-Compilation is paid once per batch shape and gradient mode; inductor keeps its result in its on-disk
-cache, which later processes reuse (`benchmarks/rollout.py` prints the compile time next to each figure).
+**Compiled periods.** With `compile=True` one period — the controller (towers → rows → QP), the control mask,
+the integrator and the barrier values at the new state — runs as a program compiled by `torch.compile` for the
+batch's shape, forward and backward. Its controller must be traceable (`SafetyLayer.solve_traced`: the active
+sets come from a candidate list fixed by the rows' structure, and nothing waits on the host). The eager path
+stays the reference; the tests hold the two to 1e−12 in states and gradients. What is rare in a closed loop —
+some sample's active-set candidate fails to verify (the QP's full test, `hdsc_torch.qp._exact.solve_fixed`),
+some sample's hard QP is infeasible (the elastic re-solve, `SafetyLayer.solve_traced`) — is a `torch.cond` in
+the same program: no Python branch on data, and the program is compiled whole (`fullgraph`). Compilation is
+paid once per batch shape and gradient mode; inductor keeps its result in its on-disk cache, which later
+processes reuse (`benchmarks/rollout.py` prints the compile time next to each figure).
 
 Euler-type schemes miss crossings between period ends. For each period with h_k, h_{k+1} > 0 the
 Brownian-bridge estimate of the probability that h crossed zero in between is
