@@ -5,8 +5,9 @@
 
 `--sweep` instead times random safety-shaped instances (`qp.testing.safety_qp`: m controls, so n = m + 1
 variables with the slack, n_b barrier rows, one Lyapunov row and 2m box rows) over n = 2 … 4 and 4 … 12 rows
-at batch 1024, forward + backward, the exact backend (eager) against qpth (the backend, default settings),
-side by side, and prints each ratio, their geometric mean and the smallest.
+at batch 1024, forward + backward, the exact backend (eager) against qpth in its default settings
+(`qpth-default`) and against the package's qpth backend, side by side, and prints each ratio, their geometric
+means and the smallest.
 
 For each problem size and batch it prints the median time per call of
 
@@ -16,6 +17,8 @@ For each problem size and batch it prints the median time per call of
                      the n = 5 problem does not enumerate, so it is left out there),
 * `qpth`           : `solve(..., backend="qpth")` (qpth.qp.QPFunction in float64, maxIter 100, with the
                      wrapper's certificate and retries),
+* `qpth-default`   : `qpth.qp.QPFunction()` in its default settings (eps 1e-12, maxIter 20, notImprovedLim
+                     3), called directly: what a user would otherwise pick,
 * `qpth-bare`      : `qpth.qp.QPFunction(eps=1e-14, maxIter=100, notImprovedLim=5)` called directly on
                      batched float64 tensors: no checks, no retries (the lower bound of qpth's cost),
 
@@ -94,13 +97,15 @@ def bench_problem(kind: str, B: int, rounds: int, compile_: bool) -> list[tuple]
     if compile_ and count_candidate_sets(G) <= ENUMERATION_MAX_SETS:
         variants["exact+compile"] = {"compile": True}
     variants["qpth"] = {"backend": "qpth"}
+    variants["qpth-default"] = {"default": True}
     variants["qpth-bare"] = {"bare": True}
     e = torch.empty(0, dtype=torch.float64)
     bare = QPFunction(eps=1e-14, verbose=-1, notImprovedLim=5, maxIter=100)
+    default = QPFunction(verbose=-1)  # verbose only silences its warnings; the rest are the defaults
 
     def run(args, kw):
-        if kw.get("bare"):
-            z = bare(*args, e, e)
+        if kw.get("bare") or kw.get("default"):
+            z = (bare if kw.get("bare") else default)(*args, e, e)
             return torch.nan_to_num(z) if z is not None else torch.zeros_like(args[1])
         return solve(*args, **kw).z
 
@@ -150,26 +155,29 @@ SWEEP = [(1, 1), (1, 5), (1, 9), (2, 1), (2, 3), (2, 5), (2, 7), (3, 1), (3, 3),
 
 
 def sweep(rounds: int) -> None:
-    """Exact (eager) against qpth on random safety-shaped instances across the issue's sizes."""
+    """Exact (eager) against qpth on random safety-shaped instances across the issue's sizes: qpth in its
+    default settings (`QPFunction()`, what a user would otherwise pick) and the package's qpth backend."""
     print(f"\nRandom safety-shaped instances, B = 1024, forward + backward ({rounds} rounds):")
     header = (
-        f"{'n':>3} {'rows':>5} {'exact ms':>9} {'qpth ms':>9} {'qpth/exact':>11}"
-        f" {'exact err':>10} {'qpth err':>10}"
+        f"{'n':>3} {'rows':>5} {'exact ms':>9} {'qpth default ms':>16} {'default/exact':>14}"
+        f" {'qpth backend ms':>16} {'backend/exact':>14} {'exact err':>10} {'default err':>12}"
     )
     print(header)
     print("-" * len(header))
-    ratios = []
+    ratios: dict[str, list[float]] = {"qpth-default": [], "qpth": []}
     for m, nb in SWEEP:
-        rows = bench_problem(f"safety m={m} nb={nb}", 1024, rounds, compile_=False)
-        exact = next(r for r in rows if r[2] == "exact")
-        qpth = next(r for r in rows if r[2] == "qpth")
-        ratios.append(qpth[4] / exact[4])
+        rows = {r[2]: r for r in bench_problem(f"safety m={m} nb={nb}", 1024, rounds, compile_=False)}
+        exact = rows["exact"]
+        for name in ratios:
+            ratios[name].append(rows[name][4] / exact[4])
         print(
-            f"{m + 1:>3} {nb + 1 + 2 * m:>5} {exact[4] * 1e3:>9.2f} {qpth[4] * 1e3:>9.2f} {ratios[-1]:>11.1f}"
-            f" {exact[5]:>10.1e} {qpth[5]:>10.1e}"
+            f"{m + 1:>3} {nb + 1 + 2 * m:>5} {exact[4] * 1e3:>9.2f} {rows['qpth-default'][4] * 1e3:>16.2f}"
+            f" {ratios['qpth-default'][-1]:>14.1f} {rows['qpth'][4] * 1e3:>16.2f} {ratios['qpth'][-1]:>14.1f}"
+            f" {exact[5]:>10.1e} {rows['qpth-default'][5]:>12.1e}"
         )
-    geo = float(np.exp(np.mean(np.log(ratios))))
-    print(f"qpth / exact: geometric mean {geo:.1f}, smallest {min(ratios):.1f}")
+    for name, label in (("qpth-default", "qpth default"), ("qpth", "qpth backend")):
+        geo = float(np.exp(np.mean(np.log(ratios[name]))))
+        print(f"{label} / exact: geometric mean {geo:.1f}, smallest {min(ratios[name]):.1f}")
 
 
 def main() -> None:

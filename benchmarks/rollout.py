@@ -279,10 +279,14 @@ def real_qp_table(car: SafetyLearner) -> None:
     def qpth_default(Q, q, G, h):
         return QPFunction()(Q, q, G, h, e, e)
 
-    ref = [quadprog_reference(*inp)[0] for inp in inputs]
+    refs = [quadprog_reference(*inp) for inp in inputs]
+    ref = [r[0] for r in refs]
+    feasible = [torch.as_tensor(r[2]) for r in refs]  # the accuracy is measured where quadprog solves
+    infeasible = sum(int((~f).sum()) for f in feasible)
     print(
         f"{len(inputs)} batches of {inputs[0][1].shape[0]} QPs, {inputs[0][2].shape[1]} rows, "
-        f"{inputs[0][1].shape[1]} variables\n"
+        f"{inputs[0][1].shape[1]} variables; {infeasible} of the {sum(f.numel() for f in feasible)} QPs "
+        "are infeasible (quadprog), left out of the accuracy column (the layer re-solves them elastically)\n"
     )
     print(
         "| solver | forward (ms) | forward+backward (ms) | qpth default / this (f+b) "
@@ -304,8 +308,8 @@ def real_qp_table(car: SafetyLearner) -> None:
         fb = time_qp(fn, inputs, 3, True)
         with torch.no_grad():
             err = max(
-                float((fn(*inp).double() - torch.as_tensor(r)).abs().nan_to_num(float("inf")).max())
-                for inp, r in zip(inputs, ref, strict=True)
+                float((fn(*inp).double() - torch.as_tensor(r))[f].abs().nan_to_num(float("inf")).max())
+                for inp, r, f in zip(inputs, ref, feasible, strict=True)
             )
         rows.append((label, f, fb, err))
     qpth_fb = rows[2][2]

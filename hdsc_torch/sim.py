@@ -200,7 +200,7 @@ def simulate(
     if gradients is not None and noise is None:  # a recomputed window must see the same increments
         noise = integrator.noise(B, system, dt, generator, dtype=x0.dtype, device=x0.device, periods=steps)
     barriers = tuple(barriers)
-    period = _compiled_period() if compile else _period
+    period = _compiled_period(x0.device.type) if compile else _period
     h0 = _barrier_values(barriers, x0)
     record = _Record(x0, h0, system.control_dim)
     x, alive = (x0, record.alive) if gradients is not None else (x0.detach(), record.alive)
@@ -262,13 +262,28 @@ def _period(controller, system, integrator, dt, barriers, x, alive, dW) -> dict[
     return out
 
 
-_COMPILED: list = []
+_COMPILED: dict[str, Callable] = {}
 #: the qualified name under which inductor's caches look up torch.cond (`HigherOrderOperator.cacheable`)
 _COND = "torch.ops.higher_order.cond"
 
+#: inductor's options for the period on CPU: the program's wrapper in C++ rather than Python, and no size,
+#: alignment or scalar asserts in it. The period is overhead-bound there: the pendulum's training program at
+#: batch 32 spent 0.19 ms per period in its kernels and about 1 ms in the Python wrapper's 385 buffer
+#: allocations, 365 reinterpretations and 145 stride asserts (profiled 2026-12-23). With these options its
+#: forward + backward period took 1.38–1.48 ms against 1.96–2.25 ms, measured interleaved, for 20 % more
+#: compile time (176 s against 146 s cold; docs/devnotes/closed_loop.md §15). The asserts check inductor's
+#: own bookkeeping, not the user's data; tests/test_compiled.py holds the program to the eager path.
+_CPU_OPTIONS = {
+    "cpp_wrapper": True,
+    "size_asserts": False,
+    "alignment_asserts": False,
+    "scalar_asserts": False,
+}
 
-def _compiled_period():
-    """`_period` through `torch.compile` (one program per batch shape, gradient mode and controller).
+
+def _compiled_period(device_type: str = "cpu") -> Callable:
+    """`_period` through `torch.compile` (one program per batch shape, gradient mode and controller), with
+    `_CPU_OPTIONS` on CPU and inductor's defaults elsewhere (the C++ wrapper is not measured on CUDA).
 
     `fullgraph`: a graph break is an error, never a silent eager stretch. The number of programs dynamo
     keeps per code object is raised to 64, since every layer (every test, every config) is a new entry.
@@ -281,7 +296,8 @@ def _compiled_period():
     branches are (pytorch/pytorch#135877): here they are graph modules, hashed into the key with the rest
     of the graph, and the key holds torch's version. tests/test_compiled.py holds a program read back
     from the cache, in a second process, to the eager rollout."""
-    if not _COMPILED:
+    key = "cpu" if device_type == "cpu" else "other"
+    if key not in _COMPILED:
         config = torch._dynamo.config
         for name in ("recompile_limit", "cache_size_limit"):
             if hasattr(config, name) and getattr(config, name) < 64:
@@ -292,8 +308,9 @@ def _compiled_period():
             _COND: torch.__version__,
             **inductor.unsafe_marked_cacheable_functions,
         }
-        _COMPILED.append(torch.compile(_period, dynamic=False, fullgraph=True))
-    return _COMPILED[0]
+        options = _CPU_OPTIONS if key == "cpu" else None
+        _COMPILED[key] = torch.compile(_period, dynamic=False, fullgraph=True, options=options)
+    return _COMPILED[key]
 
 
 def _window(
