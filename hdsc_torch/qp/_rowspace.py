@@ -75,7 +75,8 @@ def small_matmul(a: Tensor, b: Tensor) -> Tensor:
     """`a @ b` for batches of tiny matrices, (…, i, j) @ (…, j, l) → (…, i, l), as a broadcast product and
     a sum over j. Written out because inductor (CPU) leaves every batched matmul an external call, about
     35 µs each for 256 products of 3 × 8 matrices and two more in the backward, where this one fuses into
-    the kernels around it. For the compiled period (`solve_fixed`); the eager solvers keep `@`."""
+    the kernels around it. For the compiled period (`solve_fixed`, `_kkt_row_space`) and the test of the
+    chosen sets (`_check_chosen`, eager too); the rest of the eager solvers keep `@`."""
     return (a.unsqueeze(-1) * b.unsqueeze(-3)).sum(-2)
 
 
