@@ -62,7 +62,7 @@ from typing import Any, Literal
 import torch
 from torch import nn
 
-from hdsc_torch import qp
+from hdsc_torch import _elastic_op, qp
 from hdsc_torch._config import check_keys, check_option
 from hdsc_torch._io import write_atomic
 from hdsc_torch.margin import HEADROOM_FRACTION, NoiseMargin
@@ -296,8 +296,16 @@ class SafetyLayer(nn.Module):
         self.lyapunov_fallback = lyapunov_fallback
         self.recovery_step = float(recovery_step)
         self.set_noise_margin(noise_margin)
-        #: (soft, device) → the fixed active-set table of `solve_traced` (`prepare_traced`)
-        self._tables: dict[tuple[bool, str], Any] = {}
+        #: device → the fixed active-set table of `solve_traced`'s hard QP (`prepare_traced`)
+        self._tables: dict[str, Any] = {}
+
+    def __getstate__(self) -> dict[str, Any]:
+        """A copied or pickled layer drops what `prepare_traced` set up (its tables and the key under which
+        `hdsc_torch._elastic_op` finds it): the copy prepares its own, so that no key names two layers."""
+        state = super().__getstate__()
+        state.pop("_elastic_key", None)
+        state["_tables"] = {}
+        return state
 
     def set_noise_margin(self, noise_margin: NoiseMargin | dict[str, Any] | None) -> None:
         """Switch the noise margin on (a `NoiseMargin` or `{z, dt, form}`), change it, or off (None), e.g. on
@@ -335,12 +343,11 @@ class SafetyLayer(nn.Module):
         if not all(t.traceable(x) for t in towers):
             return False
         self._Q_inv = torch.linalg.inv(self.Q).to(x.device)  # Q is a buffer: data, never learned
-        for soft in (False, True):
-            key = (soft, str(x.device))
-            if key not in self._tables:
-                n, support, pairs = self._structure(soft)
-                sets = qp_exact.candidate_sets(support, pairs, n)
-                self._tables[key] = qp_exact.fixed_table(sets, len(support), n, x.device)
+        if str(x.device) not in self._tables:
+            n, support, pairs = self._structure()
+            sets = qp_exact.candidate_sets(support, pairs, n)
+            self._tables[str(x.device)] = qp_exact.fixed_table(sets, len(support), n, x.device)
+        _elastic_op.register(self)
         return True
 
     def solve_traced(self, x: torch.Tensor, u_ref: torch.Tensor | None = None) -> SafetyResult:
@@ -350,12 +357,13 @@ class SafetyLayer(nn.Module):
 
         The same answer as `solve` (the tests hold them to 1e−12). The active set is picked from a
         candidate list fixed by the rows' structure (`_structure`) rather than read from the data. The two
-        rare paths are `torch.cond`s: the QP's full test of every candidate
-        (`hdsc_torch.qp._exact.solve_fixed`), and, where some sample's hard QP is infeasible, the elastic
-        problem, solved for the whole batch and kept where it is needed (`solve` re-solves those samples
-        only). `x` must be finite (B, n) and `prepare_traced(x)` must have returned True.
+        rare paths: the QP's full test of every candidate is a `torch.cond`
+        (`hdsc_torch.qp._exact.solve_fixed`); where some sample's hard QP is infeasible, the elastic
+        re-solve is one opaque operator that runs `solve`'s own re-solve of those samples, eagerly
+        (`hdsc_torch._elastic_op`). `x` must be finite (B, n) and `prepare_traced(x)` must have returned
+        True.
         """
-        if (False, str(x.device)) not in self._tables:
+        if str(x.device) not in self._tables:
             raise ValueError(
                 f"solve_traced needs prepare_traced(x) first (on device {x.device}), and it must return True"
             )
@@ -383,12 +391,8 @@ class SafetyLayer(nn.Module):
             idx = torch.nonzero(bad).flatten()
             if self.mode == "strict":
                 raise InfeasibleQPError(idx.tolist(), x.shape[0])
-            u_el, delta_el, _, _, _ = self._solve_qp(
-                _take(rows, idx), lyapunov_on[idx], target[idx], soft=True
-            )
-            # the elastic problem is feasible by construction; should the solver still fail, the control
-            # at least respects the actuator bounds (the sample stays flagged infeasible).
-            u_el = self._clip(u_el)
+            u_el, delta_el = self._elastic_resolve(idx, rows.a, rows.b, rows.in_domain, rows.margin,
+                rows.lyapunov_in_domain, lyapunov_on, target, rows.c, rows.e)  # fmt: skip
             u = u.index_put((idx,), u_el)
             delta = delta.index_put((idx,), delta_el)
         u_out, u64, ok = self._final_check(rows, u, out_dtype)
@@ -458,23 +462,34 @@ class SafetyLayer(nn.Module):
         delta: torch.Tensor,
         feasible: torch.Tensor,
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """`solve_traced`'s elastic path: where some sample is infeasible, the elastic problem of the whole
-        batch, kept in those samples; a `torch.cond`, so that a compiled period stays one program."""
-        lyap = () if rows.c is None else (rows.c, rows.e)
+        """`solve_traced`'s elastic path: the operator `hdsc_torch::elastic_resolve` re-solves the infeasible
+        samples eagerly (`_elastic_resolve`, as `solve` does), and its answer is kept there."""
+        u_el, delta_el = torch.ops.hdsc_torch.elastic_resolve(
+            self._elastic_key, feasible, rows.a, rows.b, rows.in_domain, rows.margin,
+            rows.lyapunov_in_domain, lyapunov_on, target, rows.c, rows.e,
+        )  # fmt: skip
+        return torch.where(feasible[:, None], u, u_el), torch.where(feasible, delta, delta_el)
 
-        def keep(a, b, in_domain, margin, lyapunov_in_domain, lyapunov_on, target, u, delta, feasible, *lyap):
-            return u.clone(), delta.clone()
-
-        def elastic(
-            a, b, in_domain, margin, lyapunov_in_domain, lyapunov_on, target, u, delta, feasible, *lyap
-        ):
-            c, e = lyap if lyap else (None, None)
-            soft_rows = TowerRows(a, b, in_domain, margin, c, e, lyapunov_in_domain)
-            u_el, delta_el, _, _, _ = self._solve_qp(soft_rows, lyapunov_on, target, soft=True, traced=True)
-            return torch.where(feasible[:, None], u, self._clip(u_el)), torch.where(feasible, delta, delta_el)
-
-        operands = (rows.a, rows.b, rows.in_domain, rows.margin, rows.lyapunov_in_domain, lyapunov_on, target)
-        return torch.cond(feasible.all(), keep, elastic, (*operands, u, delta, feasible, *lyap))
+    def _elastic_resolve(
+        self,
+        idx: torch.Tensor,
+        a: torch.Tensor,
+        b: torch.Tensor,
+        in_domain: torch.Tensor,
+        margin: torch.Tensor,
+        lyapunov_in_domain: torch.Tensor,
+        lyapunov_on: torch.Tensor,
+        target: torch.Tensor,
+        c: torch.Tensor | None,
+        e: torch.Tensor | None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The elastic problem of the samples `idx` (every hard row softened, `docs/theory.md` §5), from the
+        rows of the whole batch: (u (len(idx), m) clipped into the box, δ (len(idx),)). The elastic problem
+        is feasible by construction; should the solver still fail, the control at least respects the
+        actuator bounds (the sample stays flagged infeasible)."""
+        rows = TowerRows(a, b, in_domain, margin, c, e, lyapunov_in_domain)
+        u_el, delta_el, _, _, _ = self._solve_qp(_take(rows, idx), lyapunov_on[idx], target[idx], soft=True)
+        return self._clip(u_el), delta_el
 
     def check_domain(self, x: torch.Tensor) -> None:
         """Raise `DomainError` unless every state of `x` lies in every tower's domain (naming the tower, the
@@ -632,21 +647,19 @@ class SafetyLayer(nn.Module):
         return torch.maximum(torch.minimum(u, self.u_hi.to(u.dtype)), self.u_lo.to(u.dtype))
 
     # -- the QP ---------------------------------------------------------------------------------------
-    def _structure(self, soft: bool) -> tuple[int, list[int], list[tuple[int, int]]]:
-        """The structure of the QP `_solve_qp` assembles, known without data: the number of variables, each
-        row's column support (a bit mask) and the pairs of box rows that cannot be active together. Rows:
-        the K barrier rows (u, and its own slack s_k when `soft`), the Lyapunov row (u and δ), u ≤ u_hi,
-        −u ≤ −u_lo (one column each; an infinite bound is the zero row, never active)."""
+    def _structure(self) -> tuple[int, list[int], list[tuple[int, int]]]:
+        """The structure of the hard QP `_solve_qp` assembles, known without data: the number of variables,
+        each row's column support (a bit mask) and the pairs of box rows that cannot be active together.
+        Rows: the K barrier rows (u), the Lyapunov row (u and δ), u ≤ u_hi, −u ≤ −u_lo (one column each; an
+        infinite bound is the zero row, never active)."""
         K, m = len(self.barriers), self.system.control_dim
         L = int(self.lyapunov is not None)
-        n = m + L + (K if soft else 0)
-        u_cols = (1 << m) - 1
-        support = [u_cols | ((1 << (m + L + k)) if soft else 0) for k in range(K)]
-        support += [u_cols | (1 << m)] * L
+        support = [(1 << m) - 1] * K
+        support += [((1 << m) - 1) | (1 << m)] * L
         for bound in (self.u_hi, self.u_lo):
             support += [(1 << i) if math.isfinite(float(bound[i])) else 0 for i in range(m)]
         pairs = [(K + L + i, K + L + m + i) for i in range(m)]
-        return n, support, pairs
+        return m + L, support, pairs
 
     def _box_scale(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """The non-dimensionalisation u = c + r ⊙ û of the QP (`docs/theory.md` §5): c the box centre and r
@@ -703,10 +716,10 @@ class SafetyLayer(nn.Module):
         G_box, h_box = self._box_rows(B, n, centre, half)
         G, h = torch.cat([*G_rows, G_box], 1), torch.cat([*h_rows, h_box], 1)
         if traced:
-            table = self._tables[(soft, str(target.device))]
+            table = self._tables[str(target.device)]
             H = H.expand(B, n, n)
-            H_inv = self._objective_inverse(H, n_slack, half, q_hat)
-            sol = qp_exact.solve_fixed(qp_common.Problem(H, q, G, h), table, H_inv, nested=soft)
+            H_inv = self._objective_inverse(H, half, q_hat)
+            sol = qp_exact.solve_fixed(qp_common.Problem(H, q, G, h), table, H_inv)
         else:
             sol = qp.solve(H, q, G, h, backend=self.backend)
         z = sol.z
@@ -718,11 +731,9 @@ class SafetyLayer(nn.Module):
             delta = z.new_zeros(B)
         return u, delta, sol.feasible, weight_capped, target_scaled
 
-    def _objective_inverse(
-        self, H: torch.Tensor, n_slack: int, half: torch.Tensor, q_hat: torch.Tensor
-    ) -> torch.Tensor:
+    def _objective_inverse(self, H: torch.Tensor, half: torch.Tensor, q_hat: torch.Tensor) -> torch.Tensor:
         """H⁻¹ (B, n, n) of the block-diagonal objective of `_objective` (Q̃, then the δ̂ weight, then ρ I for
-        the slacks), from Q⁻¹ (`prepare_traced`) and reciprocals: no factorisation in a compiled period."""
+        any slacks), from Q⁻¹ (`prepare_traced`) and reciprocals: no factorisation in a compiled period."""
         B, n, _ = H.shape
         m = self.system.control_dim
         inv = torch.zeros(B, n, n, dtype=H.dtype, device=H.device)

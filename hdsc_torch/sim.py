@@ -20,11 +20,13 @@ controls are recorded as 0.
 the integrator and the barrier values at the new state — runs as a program compiled by `torch.compile` for the
 batch's shape, forward and backward. Its controller must be traceable (`SafetyLayer.solve_traced`: the active
 sets come from a candidate list fixed by the rows' structure, and nothing waits on the host). The eager path
-stays the reference; the tests hold the two to 1e−12 in states and gradients. What is rare in a closed loop —
-some sample's active-set candidate fails to verify (the QP's full test, `hdsc_torch.qp._exact.solve_fixed`),
-some sample's hard QP is infeasible (the elastic re-solve, `SafetyLayer.solve_traced`) — is a `torch.cond` in
-the same program: no Python branch on data, and the program is compiled whole (`fullgraph`). Compilation is
-paid once per batch shape and gradient mode; inductor keeps its result in its on-disk cache, which later
+stays the reference; the tests hold the two to 1e−12 in states and gradients. What is rare in a closed loop
+has no Python branch on data either, and the program is compiled whole (`fullgraph`): where some sample's
+active-set candidate fails to verify, the QP's full test is a `torch.cond` in the program
+(`hdsc_torch.qp._exact.solve_fixed`); where some sample's hard QP is infeasible, the elastic re-solve is
+one opaque operator that runs the eager re-solve of those samples (`hdsc_torch._elastic_op`), so that
+inductor does not compile the elastic problem, half of the period's graph otherwise. Compilation is paid
+once per batch shape and gradient mode; inductor keeps its result in its on-disk cache, which later
 processes reuse (`benchmarks/rollout.py` prints the compile time next to each figure).
 
 Euler-type schemes miss crossings between period ends. For each period with h_k, h_{k+1} > 0 the

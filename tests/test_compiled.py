@@ -1,7 +1,7 @@
 """The compiled closed-loop period against the eager reference (`hdsc_torch.sim`, compiled periods).
 
 Both run the same episodes; the compiled period takes the traced layer (`SafetyLayer.solve_traced`: a fixed
-candidate list, the elastic re-solve behind one host-side branch) through `torch.compile`. States,
+candidate list, the elastic re-solve as one opaque operator) through `torch.compile`. States,
 controls, flags and the gradients of a loss with respect to every learnable parameter and to x0 must agree
 to 1e−12 (relative to each tensor's scale). Each case compiles a forward-and-backward program and an
 inference one, which is why the horizons are short: the agreement is per period, and a short horizon
@@ -92,11 +92,7 @@ def test_pendulum_compiled_equals_eager():
     _agree(m, torch.arange(4), 10, inference=False)
 
 
-def _custom_run(compiled: bool):
-    """A user's system (tests/systems_for_tests.py), with bounds so tight that the hard QP is infeasible in
-    some periods, rolled out over 40 periods with gradients: the rollout and the gradients of a loss with
-    respect to x0 and every parameter. Built from nothing at every call (fixed x0 and noise), so that
-    another process can run the same case."""
+def _custom_layer():
     from systems_for_tests import NoisySingleIntegrator2
 
     from hdsc_torch.functions import Ball, QuadraticLyapunov
@@ -108,6 +104,15 @@ def _custom_run(compiled: bool):
     layer = SafetyLayer(
         system, [barrier], lyap, Q=[1.0, 2.0], p=100.0, u_lo=[-0.05, -0.05], u_hi=[0.05, 0.05]
     )
+    return system, barrier, layer
+
+
+def _custom_run(compiled: bool):
+    """A user's system (tests/systems_for_tests.py), with bounds so tight that the hard QP is infeasible in
+    some periods, rolled out over 40 periods with gradients: the rollout and the gradients of a loss with
+    respect to x0 and every parameter. Built from nothing at every call (fixed x0 and noise), so that
+    another process can run the same case."""
+    system, barrier, layer = _custom_layer()
     x0 = torch.tensor([[0.3, -1.0], [0.2, -0.8], [0.0, 0.05], [-0.1, 0.0]], dtype=D)
     noise = torch.randn(40, 4, 1, 2, dtype=D, generator=torch.Generator().manual_seed(3)) * 0.1
     assert layer.prepare_traced(x0)
@@ -140,10 +145,12 @@ torch.save({"x": roll.x.detach(), "u": roll.u.detach(), "flags": roll.flags, "gr
 
 
 def test_custom_system_compiled_equals_eager_through_every_branch(tmp_path):
-    """The user's system through the elastic branch (compiled with the rest of the period) against the
-    eager re-solve; then a second process compiles the same period again, reads it back from inductor's
-    on-disk caches (FX graph and AOT autograd, `hdsc_torch.sim`: the period's torch.cond is marked
-    cacheable), and must agree with the eager rollout as closely."""
+    """The user's system through the elastic re-solve (`hdsc_torch._elastic_op`, inside the compiled
+    period; its gradient through the operator's backward) against the eager re-solve; then a second
+    process compiles the same period again, reads it back from inductor's on-disk caches (FX graph and
+    AOT autograd, `hdsc_torch.sim`: the period's torch.cond is marked cacheable; the operator's key is an
+    input, not a constant, so that the program does not depend on how many layers a process made), and
+    must agree with the eager rollout as closely."""
     import os
     import subprocess
     import sys
@@ -177,6 +184,65 @@ def test_custom_system_compiled_equals_eager_through_every_branch(tmp_path):
     assert inductor.get("fxgraph_cache_bypass", 0) == inductor.get("fxgraph_cache_miss", 0) == 0, inductor
     assert aot.get("autograd_cache_hit", 0) >= 1 and not aot.get("autograd_cache_bypass", 0), aot
     agree(saved["x"], saved["u"], saved["flags"], saved["grads"])
+
+
+def test_elastic_operator_equals_the_eager_resolve_and_its_gradient():
+    """`solve_traced` run eagerly (nothing compiled) where the hard QP is infeasible: the elastic operator
+    (`hdsc_torch._elastic_op`) gives `solve`'s control and slack, and its backward `solve`'s gradients with
+    respect to the states and every parameter. Two safe-inside balls whose lens is too thin for the noise:
+    their rows sum to γ(h₁ + h₂) − 2‖Σ‖²_F < 0 whatever u, so the elastic control is a compromise inside
+    the box (its gradient is not the box's zero)."""
+    from systems_for_tests import NoisySingleIntegrator2
+
+    from hdsc_torch.functions import Ball, QuadraticLyapunov
+    from hdsc_torch.towers import BarrierTower, LyapunovTower
+
+    system = NoisySingleIntegrator2()
+    towers = [
+        BarrierTower(system, Ball([c, 0.0], 0.6, safe="inside"), 1, gamma=1.0, alpha=1.0)
+        for c in (-0.55, 0.55)
+    ]
+    lyap = LyapunovTower(system, QuadraticLyapunov([0.0, 0.3]), 1, d=0.0)
+    layer = SafetyLayer(system, towers, lyap, Q=[1.0, 2.0], p=100.0, u_lo=[-1.0, -1.0], u_hi=[1.0, 1.0])
+    x = torch.tensor([[0.0, 0.0], [0.01, -0.02], [-0.02, 0.01], [0.3, 0.0]], dtype=D)
+    assert layer.prepare_traced(x)
+    out = {}
+    for name, solve in (("eager", layer.solve), ("traced", layer.solve_traced)):
+        layer.zero_grad()
+        xg = x.clone().requires_grad_(True)
+        res = solve(xg)
+        (res.u.pow(2).sum() + res.u.sum() + 3 * res.delta.sum()).backward()
+        grads = [xg.grad] + [p.grad.clone() for p in layer.parameters() if p.grad is not None]
+        out[name] = (res, grads)
+    (e, ge), (t, gt) = out["eager"], out["traced"]
+    assert e.feasible.tolist() == [False, False, False, True]
+    assert torch.equal(t.feasible, e.feasible)
+    inside = (e.u[:3].abs() < 1 - 1e-6).any(dim=1)
+    assert bool(inside.all()), "the elastic controls must not all sit on the box"
+    assert _close(t.u.detach(), e.u.detach()) <= TOL and _close(t.delta.detach(), e.delta.detach()) <= TOL
+    assert float(ge[0][:3].abs().amax(dim=1).min()) > 0  # every elastic sample has its own gradient
+    assert len(gt) == len(ge) > 1
+    for a, b in zip(gt, ge, strict=True):
+        assert _close(a, b) <= TOL
+
+
+def test_a_copied_layer_gets_its_own_elastic_key():
+    """A copy of a prepared layer must prepare itself (`SafetyLayer.__getstate__`), and then the elastic
+    operator finds the copy under its own key, never the original."""
+    import copy
+
+    from hdsc_torch import _elastic_op
+
+    _, _, layer = _custom_layer()
+    x = torch.tensor([[0.3, -1.0]], dtype=D)
+    assert layer.prepare_traced(x)
+    twin = copy.deepcopy(layer)
+    with pytest.raises(ValueError, match="prepare_traced"):
+        twin.solve_traced(x)
+    assert twin.prepare_traced(x)
+    assert int(twin._elastic_key) != int(layer._elastic_key)
+    assert _elastic_op._layer(twin._elastic_key) is twin and _elastic_op._layer(layer._elastic_key) is layer
+    assert layer.prepare_traced(x) and _elastic_op._layer(layer._elastic_key) is layer  # the key is kept
 
 
 def test_prepare_traced_refuses_what_cannot_be_compiled():

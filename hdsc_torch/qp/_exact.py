@@ -632,9 +632,7 @@ def fixed_table(sets: tuple[tuple[int, ...], ...], k: int, n: int, device: torch
     return _table(sets, k, min(n, k), torch.device(device))
 
 
-def solve_fixed(
-    p: Problem, tb: _Table, Q_inv: Tensor, rtol: float = 1e-9, *, nested: bool = False
-) -> QPSolution:
+def solve_fixed(p: Problem, tb: _Table, Q_inv: Tensor, rtol: float = 1e-9) -> QPSolution:
     """The exact backend on a fixed candidate list (`fixed_table`), as tensor code for fixed shapes, so that
     it can run inside one compiled program (`torch.compile(fullgraph=True)`).
 
@@ -646,8 +644,6 @@ def solve_fixed(
     gathers those samples instead, which a fixed-shape program cannot): a `torch.cond`, so that the
     program stays one graph. `p` must be valid (finite, `Q` positive definite) and `Q_inv` (B, n, n) must
     be `Q⁻¹` (the caller knows it: the safety layer's `Q` is block diagonal): nothing is checked here.
-    `nested`: the call is already inside a `torch.cond` branch (the layer's elastic path), where the full
-    test runs unconditionally (torch 2.13's inductor mislays the strides of a cond within a cond).
 
     No factorisation runs: the row space is one product with `Q_inv`, and the differentiable solve on the
     chosen set is `_kkt_row_space` (the unrolled LDLᵀ of the selection, now recorded by autograd), the
@@ -674,10 +670,7 @@ def solve_fixed(
     # the full test only where some sample's candidate fails to verify: `torch.cond`, one program
     operands = (idx, valid, rs.M, rs.r, rs.habs, rs.z0n, rs.zero_row, rs.zero_infeasible, tb.rows)
     operands = (*operands, tb.mflat, tb.vflat)
-    if nested:  # inside another torch.cond's branch: no cond within a cond (inductor mislays its strides)
-        idx, feasible, optimal = full_test(*operands)
-    else:
-        idx, feasible, optimal = torch.cond(valid.all(), verified, full_test, operands)
+    idx, feasible, optimal = torch.cond(valid.all(), verified, full_test, operands)
     mask = idx < k
     idx = torch.where(mask, idx, 0)
     z, lamA = _kkt_row_space(p, Q_inv.to(p.q.dtype), idx, mask)
