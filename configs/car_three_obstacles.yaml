@@ -12,7 +12,7 @@
 # every gain and d.
 seed_everything: 0
 trainer:
-  max_steps: 20  # 30 steps picked step 20 (best val/objective) on the slower machine of docs/devnotes/closed_loop.md §7
+  max_steps: 30  # on the compiled period (model.compile below): 30 steps in the time 20 eager ones took a third of (docs/devnotes/closed_loop.md §16)
   val_check_interval: 10
   check_val_every_n_epoch: null
   num_sanity_val_steps: 0
@@ -53,10 +53,11 @@ model:
   x0_spread: [0.05, 0.05, 0.05, 0.05]
   T: 8.0
   dt: 0.01
-  lr: 0.1
+  lr: 0.03  # at 0.1 the fit's outcome hung on rounding: eager 1000/1000 goals, compiled 799/1000 (docs/devnotes/closed_loop.md §16)
   state_grad_clip: 3.2  # ‖∂ℓ_b/∂x_k‖ ≤ c per trajectory, any batch size (hdsc_torch.sim.Backprop)
   causal_safety: true  # safety terms judge the visited states at fixed gains (docs/devnotes/closed_loop.md §7)
   checkpoint_every: null  # the whole 8 s graph: about 1 GB at batch 32, and 3× faster than checkpointing
+  compile: training  # the training steps' periods compiled (hdsc_torch.sim); validation and the held-out tables eager
 data:
   batch_size: 32
   train_episodes: 960

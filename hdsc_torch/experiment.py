@@ -23,7 +23,7 @@ import math
 import time
 import warnings
 from collections.abc import Callable, Sequence
-from typing import Any
+from typing import Any, Literal
 
 import torch
 from torch import nn
@@ -111,7 +111,10 @@ class Experiment(nn.Module):
         policy: `{hidden: [sizes]}`: a policy network giving u_ref, or None.
         seed: the seed of the episodes.
         compile: run each closed-loop period as one compiled program (`hdsc_torch.sim`, compiled periods),
-            where the layer can be traced (`SafetyLayer.prepare_traced`); otherwise, and with False, eager.
+            where the layer can be traced (`SafetyLayer.prepare_traced`): True for every rollout,
+            `"training"` for the rollouts with gradients only (the training steps; validation and held-out
+            evaluation then run eagerly: each of their batch sizes would be one more program to compile,
+            a minute or more on a CPU, for a few rollouts); otherwise, and with False, eager.
     """
 
     def __init__(
@@ -126,7 +129,7 @@ class Experiment(nn.Module):
         nominal: dict[str, Any] | None = None,
         policy: dict[str, Any] | None = None,
         seed: int = 0,
-        compile: bool = False,
+        compile: bool | Literal["training"] = False,
     ):
         super().__init__()
         #: what rebuilds this closed loop (`config`): the arguments as given, a layer object as its data
@@ -143,8 +146,8 @@ class Experiment(nn.Module):
             "seed": seed,
             "compile": compile,
         }
-        if not isinstance(compile, bool):
-            raise ValueError(f"model.compile must be true or false, got {compile!r}")
+        if not (isinstance(compile, bool) or compile == "training"):
+            raise ValueError(f'model.compile must be true, false or "training", got {compile!r}')
         self.compile = compile
         if isinstance(layer, SafetyLayer):
             margin = layer.noise_margin
@@ -247,10 +250,11 @@ class Experiment(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.solve(x).u
 
-    def controller(self, x0: torch.Tensor) -> tuple[Controller, bool]:
+    def controller(self, x0: torch.Tensor, training: bool = False) -> tuple[Controller, bool]:
         """The closed loop's controller and whether its periods are compiled: `solve_traced` when `compile`
-        is on and the layer can be traced at `x0` (else `solve`, with a warning naming why not)."""
-        if not self.compile:
+        is on for this rollout (True, or `"training"` for a rollout with gradients, `training`) and the
+        layer can be traced at `x0` (else `solve`, with a warning naming why not)."""
+        if not (self.compile is True or (self.compile == "training" and training)):
             return self.solve, False
         if self.layer.prepare_traced(x0.detach()):
             return self.solve_traced, True
@@ -288,7 +292,7 @@ class Experiment(nn.Module):
         """The differentiable closed-loop rollout from `x0` driven by `noise` (`hdsc_torch.sim.simulate` with
         `gradients`, default `Backprop()`: the whole graph, exact gradients)."""
         barriers = [t.function for t in self.layer.barriers]
-        controller, compiled = self.controller(x0)
+        controller, compiled = self.controller(x0, training=torch.is_grad_enabled())
         return simulate(
             self.layer.system,
             controller,

@@ -189,7 +189,7 @@ class SafetyLearner(pl.LightningModule):
         seed: the global seed of the episodes (with the episode id it seeds each episode's generator).
         figure_trajectories: how many validation trajectories the TensorBoard figures draw.
         compile: run each closed-loop period as one compiled program (`hdsc_torch.sim`, compiled
-            periods; `Experiment`).
+            periods; `Experiment`): True, False, or `"training"` (the training steps' rollouts only).
         max_skipped_steps: stop with `TrainingStoppedError` (after writing `last.ckpt`) once this many
             consecutive steps were skipped (a non-finite gradient, or a step that would make a parameter
             non-finite); skipped steps do not count toward `trainer.max_steps`.
@@ -222,7 +222,7 @@ class SafetyLearner(pl.LightningModule):
         causal_safety: bool = False,
         seed: int = 0,
         figure_trajectories: int = 7,
-        compile: bool = False,
+        compile: bool | Literal["training"] = False,
         max_skipped_steps: int = 3,
     ):
         arguments = {k: v for k, v in locals().items() if k not in ("self", "experiment", "__class__")}
