@@ -12,7 +12,7 @@
 # every gain and d.
 seed_everything: 0
 trainer:
-  max_steps: 30  # on the compiled period (model.compile below): 30 steps in the time 20 eager ones took a third of (docs/devnotes/closed_loop.md §16)
+  max_steps: 30  # on the compiled period (model.compile below) 30 steps take less time than 20 eager ones did (docs/devnotes/closed_loop.md §16)
   val_check_interval: 10
   check_val_every_n_epoch: null
   num_sanity_val_steps: 0
