@@ -259,7 +259,7 @@ def real_qp_table(car: SafetyLearner) -> None:
     e = torch.empty(0, dtype=D)
     layer = car.layer
     layer.prepare_traced(car.experiment.x0[None])
-    table = layer._tables[(False, "cpu")]
+    table = layer._tables["cpu"]
     for Q, *_ in inputs:  # the car's objective is diagonal, H = diag(Q, p s²): its inverse is elementwise
         assert torch.equal(Q, torch.diag_embed(torch.diagonal(Q, dim1=-2, dim2=-1)))
 
