@@ -259,3 +259,24 @@ def test_prepare_traced_refuses_what_cannot_be_compiled():
         m2 = _learner("car_three_obstacles", T=0.1, compile=True)
         m2.layer.mode = "strict"
         m2.experiment.controller(x)
+
+
+def test_compile_training_compiles_the_rollouts_with_gradients_only():
+    """`model.compile: training` (the default config's): a rollout with gradients gets the traced layer,
+    one without (validation, the held-out tables) the eager one; True compiles both, False neither."""
+    m = _learner("car_three_obstacles", T=0.1)
+    assert m.experiment.compile == "training"  # the shipped default
+    x0 = m.experiment.x0[None]
+    exp = m.experiment
+    for setting, with_grad, without_grad in (
+        ("training", True, False),
+        (True, True, True),
+        (False, False, False),
+    ):
+        exp.compile = setting
+        controller, compiled = exp.controller(x0, training=True)
+        assert compiled is with_grad and (controller == exp.solve_traced) is with_grad
+        controller, compiled = exp.controller(x0, training=False)
+        assert compiled is without_grad and (controller == exp.solve_traced) is without_grad
+    with pytest.raises(ValueError, match="model.compile"):
+        _learner("car_three_obstacles", T=0.1, compile="sometimes")
