@@ -58,10 +58,11 @@ def _layer(key: Tensor) -> Any:
 
 def _solve(key, feasible, a, b, in_domain, margin, lyapunov_in_domain, lyapunov_on, target, c, e):
     """(u_el, δ_el) of the infeasible samples `idx`, differentiable in the given tensors, and `idx`."""
+    from hdsc_torch.layer import TowerRows  # here: hdsc_torch.layer imports this module
+
     idx = torch.nonzero(~feasible).flatten()
-    u_el, delta_el = _layer(key)._elastic_resolve(
-        idx, a, b, in_domain, margin, lyapunov_in_domain, lyapunov_on, target, c, e
-    )
+    rows = TowerRows(a, b, in_domain, margin, c, e, lyapunov_in_domain)
+    u_el, delta_el = _layer(key)._elastic_resolve(rows, idx, lyapunov_on, target)
     return u_el, delta_el, idx
 
 
@@ -83,10 +84,10 @@ def elastic_resolve(
     u_out, delta_out = target.new_zeros(B, m), target.new_zeros(B)
     if bool(feasible.all()):
         return u_out, delta_out
-    with torch.no_grad():
-        u_el, delta_el, idx = _solve(
-            key, feasible, a, b, in_domain, margin, lyapunov_in_domain, lyapunov_on, target, c, e
-        )
+    # the body runs below the dispatcher's autograd key: no graph is recorded here
+    u_el, delta_el, idx = _solve(
+        key, feasible, a, b, in_domain, margin, lyapunov_in_domain, lyapunov_on, target, c, e
+    )
     u_out = u_out.index_put((idx,), u_el.to(u_out.dtype))
     return u_out, delta_out.index_put((idx,), delta_el.to(u_out.dtype))
 

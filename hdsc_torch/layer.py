@@ -391,8 +391,7 @@ class SafetyLayer(nn.Module):
             idx = torch.nonzero(bad).flatten()
             if self.mode == "strict":
                 raise InfeasibleQPError(idx.tolist(), x.shape[0])
-            u_el, delta_el = self._elastic_resolve(idx, rows.a, rows.b, rows.in_domain, rows.margin,
-                rows.lyapunov_in_domain, lyapunov_on, target, rows.c, rows.e)  # fmt: skip
+            u_el, delta_el = self._elastic_resolve(rows, idx, lyapunov_on, target)
             u = u.index_put((idx,), u_el)
             delta = delta.index_put((idx,), delta_el)
         u_out, u64, ok = self._final_check(rows, u, out_dtype)
@@ -471,23 +470,12 @@ class SafetyLayer(nn.Module):
         return torch.where(feasible[:, None], u, u_el), torch.where(feasible, delta, delta_el)
 
     def _elastic_resolve(
-        self,
-        idx: torch.Tensor,
-        a: torch.Tensor,
-        b: torch.Tensor,
-        in_domain: torch.Tensor,
-        margin: torch.Tensor,
-        lyapunov_in_domain: torch.Tensor,
-        lyapunov_on: torch.Tensor,
-        target: torch.Tensor,
-        c: torch.Tensor | None,
-        e: torch.Tensor | None,
+        self, rows: TowerRows, idx: torch.Tensor, lyapunov_on: torch.Tensor, target: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """The elastic problem of the samples `idx` (every hard row softened, `docs/theory.md` §5), from the
         rows of the whole batch: (u (len(idx), m) clipped into the box, δ (len(idx),)). The elastic problem
         is feasible by construction; should the solver still fail, the control at least respects the
         actuator bounds (the sample stays flagged infeasible)."""
-        rows = TowerRows(a, b, in_domain, margin, c, e, lyapunov_in_domain)
         u_el, delta_el, _, _, _ = self._solve_qp(_take(rows, idx), lyapunov_on[idx], target[idx], soft=True)
         return self._clip(u_el), delta_el
 
