@@ -1,20 +1,22 @@
 """Benchmark of the batched QP backends, measured side by side in one run (float64, CPU).
 
     python benchmarks/qp.py [--threads N] [--no-compile] [--rounds R]
-    python benchmarks/qp.py --sweep [--threads N] [--rounds R]
+    python benchmarks/qp.py --sweep [--threads N] [--rounds R] [--no-compile]
 
 `--sweep` instead times random safety-shaped instances (`qp.testing.safety_qp`: m controls, so n = m + 1
 variables with the slack, n_b barrier rows, one Lyapunov row and 2m box rows) over n = 2 … 4 and 4 … 12 rows
-at batch 1024, forward + backward, the exact backend (eager) against qpth in its default settings
+at batch 1024, forward + backward, the exact backend (eager, and compiled: `compile=True`, with the seconds
+its first calls took to compile or to read inductor's cache) against qpth in its default settings
 (`qpth-default`) and against the package's qpth backend, side by side, and prints each ratio, their geometric
-means and the smallest.
+means and the smallest; then the compiled enumeration against the compiled dual method near
+`COMPILED_ENUMERATION_MAX_SETS`.
 
 For each problem size and batch it prints the median time per call of
 
 * `exact`          : `solve(..., backend="exact")` in eager mode (enumeration for the safety QP, the
                      dual active-set method for n = 5, 12 rows),
-* `exact+compile`  : the same with `compile=True` (the enumeration kernel through `torch.compile`;
-                     the n = 5 problem does not enumerate, so it is left out there),
+* `exact+compile`  : the same with `compile=True` (the selection and the KKT solve as compiled
+                     fixed-shape programs, `hdsc_torch.qp._compiled`),
 * `qpth`           : `solve(..., backend="qpth")` (qpth.qp.QPFunction in float64, maxIter 100, with the
                      wrapper's certificate and retries),
 * `qpth-default`   : `qpth.qp.QPFunction()` in its default settings (eps 1e-12, maxIter 20, notImprovedLim
@@ -47,7 +49,7 @@ from qpth.qp import QPFunction
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from hdsc_torch.qp import ENUMERATION_MAX_SETS, count_candidate_sets, solve
+from hdsc_torch.qp import COMPILED_ENUMERATION_MAX_SETS, ENUMERATION_MAX_SETS, count_candidate_sets, solve
 from hdsc_torch.qp.testing import generic_qp, quadprog_reference, safety_qp
 
 
@@ -94,7 +96,7 @@ def bench_problem(kind: str, B: int, rounds: int, compile_: bool) -> list[tuple]
     w = torch.randn(B, q.shape[1], dtype=torch.float64, generator=torch.Generator().manual_seed(0))
     leaves = [t.clone().requires_grad_() for t in (Q, q, G, h)]
     variants: dict[str, dict] = {"exact": {"backend": "exact"}}
-    if compile_ and count_candidate_sets(G) <= ENUMERATION_MAX_SETS:
+    if compile_:
         variants["exact+compile"] = {"compile": True}
     variants["qpth"] = {"backend": "qpth"}
     variants["qpth-default"] = {"default": True}
@@ -124,12 +126,18 @@ def bench_problem(kind: str, B: int, rounds: int, compile_: bool) -> list[tuple]
     for name, kw in variants.items():
         cases[(name, "fwd")] = fwd(kw)
         cases[(name, "fwd+bwd")] = fwd_bwd(kw)
+    compile_s = float("nan")
+    if "exact+compile" in variants:  # the first calls compile (or read inductor's cache): timed apart
+        t0 = time.perf_counter()
+        cases[("exact+compile", "fwd")]()
+        cases[("exact+compile", "fwd+bwd")]()
+        compile_s = time.perf_counter() - t0
     t = measure(cases, rounds)
     rows = []
     for name, kw in variants.items():
         z = run((Q, q, G, h), kw).detach()
         err = float(np.abs(z.numpy() - z_ref).max())
-        rows.append((kind, B, name, t[(name, "fwd")], t[(name, "fwd+bwd")], err))
+        rows.append((kind, B, name, t[(name, "fwd")], t[(name, "fwd+bwd")], err, compile_s))
     return rows
 
 
@@ -154,30 +162,66 @@ def threshold_table(rounds: int) -> None:
 SWEEP = [(1, 1), (1, 5), (1, 9), (2, 1), (2, 3), (2, 5), (2, 7), (3, 1), (3, 3), (3, 5)]
 
 
-def sweep(rounds: int) -> None:
-    """Exact (eager) against qpth on random safety-shaped instances across the issue's sizes: qpth in its
-    default settings (`QPFunction()`, what a user would otherwise pick) and the package's qpth backend."""
+def sweep(rounds: int, compile_: bool) -> None:
+    """The exact backend, eager and compiled, against qpth on random safety-shaped instances across the
+    issue's sizes: qpth in its default settings (`QPFunction()`, what a user would otherwise pick) and the
+    package's qpth backend."""
     print(f"\nRandom safety-shaped instances, B = 1024, forward + backward ({rounds} rounds):")
     header = (
-        f"{'n':>3} {'rows':>5} {'exact ms':>9} {'qpth default ms':>16} {'default/exact':>14}"
-        f" {'qpth backend ms':>16} {'backend/exact':>14} {'exact err':>10} {'default err':>12}"
+        f"{'n':>3} {'rows':>5} {'sets':>5} {'exact ms':>9} {'compiled ms':>12} {'compile s':>10}"
+        f" {'qpth default ms':>16} {'default/exact':>14} {'default/compiled':>17}"
+        f" {'qpth backend ms':>16} {'backend/exact':>14} {'exact err':>10} {'compiled err':>13}"
+        f" {'default err':>12}"
     )
     print(header)
     print("-" * len(header))
-    ratios: dict[str, list[float]] = {"qpth-default": [], "qpth": []}
+    keys = ["exact", "exact+compile"] if compile_ else ["exact"]
+    ratios: dict[tuple[str, str], list[float]] = {(d, x): [] for d in ("qpth-default", "qpth") for x in keys}
     for m, nb in SWEEP:
-        rows = {r[2]: r for r in bench_problem(f"safety m={m} nb={nb}", 1024, rounds, compile_=False)}
-        exact = rows["exact"]
-        for name in ratios:
-            ratios[name].append(rows[name][4] / exact[4])
+        kind = f"safety m={m} nb={nb}"
+        rows = {r[2]: r for r in bench_problem(kind, 1024, rounds, compile_=compile_)}
+        for d, x in ratios:
+            ratios[(d, x)].append(rows[d][4] / rows[x][4])
+        comp = rows.get("exact+compile", (0,) * 4 + (float("nan"),) * 3)
+        sets = count_candidate_sets(problem(kind, 8)[2])
         print(
-            f"{m + 1:>3} {nb + 1 + 2 * m:>5} {exact[4] * 1e3:>9.2f} {rows['qpth-default'][4] * 1e3:>16.2f}"
-            f" {ratios['qpth-default'][-1]:>14.1f} {rows['qpth'][4] * 1e3:>16.2f} {ratios['qpth'][-1]:>14.1f}"
-            f" {exact[5]:>10.1e} {rows['qpth-default'][5]:>12.1e}"
+            f"{m + 1:>3} {nb + 1 + 2 * m:>5} {sets:>5} {rows['exact'][4] * 1e3:>9.2f} {comp[4] * 1e3:>12.2f}"
+            f" {comp[6]:>10.0f} {rows['qpth-default'][4] * 1e3:>16.2f}"
+            f" {rows['qpth-default'][4] / rows['exact'][4]:>14.1f} {rows['qpth-default'][4] / comp[4]:>17.1f}"
+            f" {rows['qpth'][4] * 1e3:>16.2f} {rows['qpth'][4] / rows['exact'][4]:>14.1f}"
+            f" {rows['exact'][5]:>10.1e} {comp[5]:>13.1e} {rows['qpth-default'][5]:>12.1e}"
         )
-    for name, label in (("qpth-default", "qpth default"), ("qpth", "qpth backend")):
-        geo = float(np.exp(np.mean(np.log(ratios[name]))))
-        print(f"{label} / exact: geometric mean {geo:.1f}, smallest {min(ratios[name]):.1f}")
+    for (d, x), v in ratios.items():
+        geo = float(np.exp(np.mean(np.log(v))))
+        label = {"qpth-default": "qpth default", "qpth": "qpth backend"}[d]
+        print(f"{label} / {x}: geometric mean {geo:.1f}, smallest {min(v):.1f}")
+    if compile_:
+        compiled_threshold_table(rounds)
+
+
+def compiled_threshold_table(rounds: int) -> None:
+    """Compiled enumeration against the compiled dual method near `COMPILED_ENUMERATION_MAX_SETS`."""
+    print(
+        "\nCompiled: enumeration vs dual method (safety-shaped, B = 1024, forward + backward, "
+        f"{rounds} rounds):"
+    )
+    print(f"{'n':>3} {'rows':>5} {'sets':>5} {'enumerate ms':>13} {'dual ms':>8} {'dual/enum':>10}")
+    for m, nb in [(2, 3), (2, 5), (3, 1), (2, 7), (3, 3), (3, 5)]:
+        Q, q, G, h = problem(f"safety m={m} nb={nb}", 1024)
+        leaves = [t.clone().requires_grad_() for t in (Q, q, G, h)]
+        w = torch.randn(1024, m + 1, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+
+        def f(method, leaves=leaves, w=w):
+            for t in leaves:
+                t.grad = None
+            (solve(*leaves, method=method, compile=True).z * w).sum().backward()
+
+        t = measure({"e": lambda f=f: f("enumerate"), "d": lambda f=f: f("dual")}, rounds)
+        print(
+            f"{m + 1:>3} {nb + 1 + 2 * m:>5} {count_candidate_sets(G):>5} {t['e'] * 1e3:>13.2f}"
+            f" {t['d'] * 1e3:>8.2f} {t['d'] / t['e']:>10.2f}"
+        )
+    print(f"COMPILED_ENUMERATION_MAX_SETS = {COMPILED_ENUMERATION_MAX_SETS}")
 
 
 def main() -> None:
@@ -193,7 +237,7 @@ def main() -> None:
         f"median of {args.rounds} interleaved rounds"
     )
     if args.sweep:
-        sweep(args.rounds)
+        sweep(args.rounds, not args.no_compile)
         return
     rows = []
     for kind, B in [("n=3, 6 rows", 32), ("n=3, 6 rows", 1024), ("n=5, 12 rows", 32), ("n=5, 12 rows", 1024)]:
@@ -205,7 +249,7 @@ def main() -> None:
     )
     print(header)
     print("-" * len(header))
-    for kind, B, name, tf, tfb, err in rows:
+    for kind, B, name, tf, tfb, err, _ in rows:
         ref = next(r for r in rows if r[:3] == (kind, B, "qpth"))
         bare = next(r for r in rows if r[:3] == (kind, B, "qpth-bare"))
         ratios = f"{ref[3] / tf:>11.1f} {ref[4] / tfb:>11.1f} {bare[4] / tfb:>11.1f}"

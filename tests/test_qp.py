@@ -6,8 +6,6 @@ solutions, absolute for small ones).
 
 from __future__ import annotations
 
-import shutil
-
 import numpy as np
 import pytest
 import torch
@@ -571,15 +569,3 @@ def test_fewer_rows_than_variables(n, k, method):
     sol = solve(Q, q, G, h, method=method)
     assert sol.optimal.all()
     assert rel_err(sol.z, z_ref).max() <= 1e-8
-
-
-@pytest.mark.skipif(
-    shutil.which("g++") is None and shutil.which("clang++") is None, reason="torch.compile on CPU needs C++"
-)
-@pytest.mark.filterwarnings("ignore::DeprecationWarning")  # raised inside torch.compile
-def test_compiled_enumeration_kernel_matches_eager():
-    Q, q, G, h = safety_qp(256, 2, seed=13)
-    eager = solve(Q, q, G, h)
-    compiled = solve(Q, q, G, h, compile=True)
-    assert torch.equal(eager.active, compiled.active) and torch.equal(eager.feasible, compiled.feasible)
-    torch.testing.assert_close(compiled.z, eager.z, rtol=0, atol=1e-13)

@@ -84,10 +84,19 @@ from torch import Tensor
 from hdsc_torch._config import check_option
 
 from ._common import QPSolution, validate
+from ._compiled import COMPILED_ENUMERATION_MAX_SETS, solve_compiled
 from ._exact import ENUMERATION_MAX_SETS, Method, count_candidate_sets, solve_exact
 from ._qpth import solve_qpth
 
-__all__ = ["ENUMERATION_MAX_SETS", "Backend", "Method", "QPSolution", "count_candidate_sets", "solve"]
+__all__ = [
+    "COMPILED_ENUMERATION_MAX_SETS",
+    "ENUMERATION_MAX_SETS",
+    "Backend",
+    "Method",
+    "QPSolution",
+    "count_candidate_sets",
+    "solve",
+]
 
 Backend = Literal["exact", "qpth"]
 
@@ -120,8 +129,13 @@ def solve(
             the verified point its answers are certified against): a row holds when its residual, as
             a `Q`-norm distance, is at most `rtol (‖z₀‖_Q + |hᵢ|/‖Gᵢ‖_{Q⁻¹}) + 1000 ε ‖λ̂‖₁`
             (`z₀ = −Q⁻¹q`, `λ̂` the multipliers in the same units); see `hdsc_torch.qp._rowspace`.
-        compile: exact backend only: run the enumeration kernel through `torch.compile` (one
-            compilation per batch shape: for fixed shapes).
+        compile: exact backend only: run the solve as compiled fixed-shape programs
+            (`torch.compile`; `hdsc_torch.qp._compiled`): the same active sets, flags and gradients as
+            the eager backend (the enumeration on a fixed candidate list up to
+            `COMPILED_ENUMERATION_MAX_SETS` sets, else the dual method on `min(n, k)` slots inside one
+            `torch.while_loop`), about 2–5× faster at batch 1,024 once compiled. Each new batch shape,
+            row structure or gradient mode is one more compilation (15–35 s on 2 CPU cores, read back
+            from inductor's on-disk cache in later processes): for fixed shapes.
         max_iter: the dual method's iteration limit (default `10 (k + n) + 20`) or qpth's `maxIter`
             (default 100).
         cert_tol: qpth backend only: qpth's answer is certified (`optimal = True`) when it is within
@@ -139,5 +153,7 @@ def solve(
     check_option("backend", backend, Backend)
     p = validate(Q, q, G, h)
     if backend == "exact":
-        return solve_exact(p, method=method, rtol=rtol, max_iter=max_iter, compile=compile)
+        if compile:
+            return solve_compiled(p, method=method, rtol=rtol, max_iter=max_iter)
+        return solve_exact(p, method=method, rtol=rtol, max_iter=max_iter)
     return solve_qpth(p, max_iter=100 if max_iter is None else max_iter, cert_tol=cert_tol, rtol=rtol)

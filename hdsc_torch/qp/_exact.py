@@ -48,8 +48,8 @@ and uses the dual method otherwise. Measured (`benchmarks/qp.py`, forward, B = 1
 enumeration is faster up to about 60 sets (1.3–1.4× at 42–57 sets), the dual method from about 130
 (1.25× at 130 sets, 1.7× at 163, 3× at 386); the crossover, interpolated, is near 100 sets. The
 safety QP (n = 3, 6–9 rows) has 28–70 sets after pruning: it is always enumerated; n = 5 with 12 rows
-(1,586 sets) is not. `compile=True` runs the enumeration kernel through `torch.compile` (about 2×
-faster at B = 1024; one compilation per batch shape, so meant for fixed shapes).
+(1,586 sets) is not. `solve(..., compile=True)` runs the same selection as fixed-shape compiled
+programs instead (`hdsc_torch.qp._compiled`).
 
 ## The differentiable solve
 
@@ -222,6 +222,12 @@ def _ldl_solve(m: list[list[Tensor]], rhs: list[Tensor]) -> tuple[list[Tensor], 
     below its rounding error (`PIVOT_REL`); there the pivot is clamped to `PIVOT_TOL`, so that the values
     stay finite. Only arithmetic and comparisons: no `torch.where`, which is about 15× slower than a
     multiplication on CPU."""
+    x, ok, _ = ldl_solve_pivots(m, rhs)
+    return x, ok
+
+
+def ldl_solve_pivots(m: list[list[Tensor]], rhs: list[Tensor]) -> tuple[list[Tensor], Tensor, Tensor]:
+    """`_ldl_solve`, and the least pivot `min_j d_j` (before clamping) as a third result."""
     s = len(rhs)
     low: list[list[Tensor]] = [[rhs[0]] * s for _ in range(s)]  # low[i][j] = L_ij, j < i
     ld: list[list[Tensor]] = [[rhs[0]] * s for _ in range(s)]  # ld[i][j] = L_ij d_j
@@ -257,8 +263,8 @@ def _ldl_solve(m: list[list[Tensor]], rhs: list[Tensor]) -> tuple[list[Tensor], 
         for t in range(i + 1, s):
             v = v - low[t][i] * x[t]
         x[i] = v
-    assert ok is not None
-    return x, ok
+    assert ok is not None and dmin is not None
+    return x, ok, dmin
 
 
 def _enumerate_dual_kernel(
@@ -269,12 +275,20 @@ def _enumerate_dual_kernel(
     Works in a `(slots, slots, S, B)` layout (each entry of every candidate's `M̂_AA` a contiguous
     `(S, B)` block). Returns `(chosen (B,) long, λ̂ of the chosen set (B, s))`."""
     B, k = r.shape
+    return enumerate_dual_kernel_t(M.reshape(B, k * k).T, r.T, habs.T, z0n, mflat, vflat, S, rtol)
+
+
+def enumerate_dual_kernel_t(
+    Mt: Tensor, r: Tensor, habs: Tensor, z0n: Tensor, mflat: Tensor, vflat: Tensor, S: int, rtol: float
+) -> tuple[Tensor, Tensor]:
+    """`_enumerate_dual_kernel` on batch-last inputs: `Mt (k², B)` (M̂ flattened row-major) and
+    `r, habs (k, B)`."""
+    B = r.shape[1]
     s = vflat.shape[0] // S
-    one, zero = M.new_ones(1, B), M.new_zeros(1, B)
-    Mt = torch.cat([M.reshape(B, k * k).T, one, zero], 0)
-    Ms = Mt.index_select(0, mflat).view(s, s, S, B)
-    rs = torch.cat([r.T, zero], 0).index_select(0, vflat).view(s, S, B)
-    hs = torch.cat([habs.T, zero], 0).index_select(0, vflat).view(s, S, B)
+    one, zero = Mt.new_ones(1, B), Mt.new_zeros(1, B)
+    Ms = torch.cat([Mt, one, zero], 0).index_select(0, mflat).view(s, s, S, B)
+    rs = torch.cat([r, zero], 0).index_select(0, vflat).view(s, S, B)
+    hs = torch.cat([habs, zero], 0).index_select(0, vflat).view(s, S, B)
     lam, ok = _ldl_solve([[Ms[i, j] for j in range(s)] for i in range(s)], [rs[i] for i in range(s)])
     lam1, obj, lam_min, hsum = lam[0].abs(), lam[0] * rs[0], lam[0], hs[0]
     for j in range(1, s):
@@ -338,17 +352,6 @@ def _enumerate_full_kernel(
     return chosen, pfeas.any(-1), any_valid
 
 
-_compiled: dict[str, object] = {}
-
-
-def _maybe_compiled(fn, compile: bool):
-    if not compile:
-        return fn
-    if fn.__name__ not in _compiled:
-        _compiled[fn.__name__] = torch.compile(fn, dynamic=False)
-    return _compiled[fn.__name__]
-
-
 def _check_chosen(rs: RowSpace, idx: Tensor, lam: Tensor, rtol: float) -> Tensor:
     """Primal feasibility of the chosen sets `idx (B, s)` (dummy index k) with multipliers `lam (B, s)`."""
     M, r = rs.M, rs.r
@@ -365,7 +368,7 @@ def _check_chosen(rs: RowSpace, idx: Tensor, lam: Tensor, rtol: float) -> Tensor
 
 
 def _select_enumerate(
-    rs: RowSpace, sets: tuple[tuple[int, ...], ...], n: int, rtol: float, compile: bool
+    rs: RowSpace, sets: tuple[tuple[int, ...], ...], n: int, rtol: float
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Returns `(idx (B, s) long, slot_mask (B, s) bool, feasible (B,), optimal (B,))`.
 
@@ -378,11 +381,12 @@ def _select_enumerate(
     tb = _table(sets, k, slots, rs.r.device)
     S = tb.rows.shape[0]
     chunk = max(1, _CHUNK_ELEMENTS // max(1, S * (slots + slots * slots)))
-    kernel = _maybe_compiled(_enumerate_dual_kernel, compile)
     parts = []
     for b0 in range(0, B, chunk):
         sl = slice(b0, min(B, b0 + chunk))
-        parts.append(kernel(rs.M[sl], rs.r[sl], rs.habs[sl], rs.z0n[sl], tb.mflat, tb.vflat, S, rtol))
+        parts.append(
+            _enumerate_dual_kernel(rs.M[sl], rs.r[sl], rs.habs[sl], rs.z0n[sl], tb.mflat, tb.vflat, S, rtol)
+        )
     chosen, lam = (torch.cat(t) for t in zip(*parts, strict=True))
     idx = tb.rows[chosen]
     valid = _check_chosen(rs, idx, lam, rtol)
@@ -504,7 +508,7 @@ def _select_dual(
             support, pairs = _structure(G[sub])
             sets = _candidate_list(k, n, support, pairs)
             if len(sets) <= REPAIR_MAX_SETS:
-                i2, m2, f2, o2 = _select_enumerate(rs.take(sub), sets, n, rtol, False)
+                i2, m2, f2, o2 = _select_enumerate(rs.take(sub), sets, n, rtol)
                 idx[sub], mask[sub], feasible[sub], optimal[sub] = i2, m2, f2, o2
     return idx, mask, feasible, optimal
 
@@ -563,7 +567,6 @@ def select_active_set(
     method: Method = "auto",
     rtol: float = 1e-9,
     max_iter: int | None = None,
-    compile: bool = False,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """The active set of every sample (no grad): `(idx (B, s), slot_mask (B, s), feasible, optimal)`."""
     k, n = G.shape[1:]
@@ -574,7 +577,7 @@ def select_active_set(
         if method == "auto" and len(sets) > ENUMERATION_MAX_SETS:
             sets = None
     if sets is not None:
-        return _select_enumerate(rs, sets, n, rtol, compile)
+        return _select_enumerate(rs, sets, n, rtol)
     iters = max_iter if max_iter is not None else 10 * (k + n) + 20
     return _select_dual(rs, G, n, rtol, iters)
 
@@ -585,7 +588,6 @@ def solve_exact(
     method: Method = "auto",
     rtol: float = 1e-9,
     max_iter: int | None = None,
-    compile: bool = False,
 ) -> QPSolution:
     """The exact backend on validated inputs (see the module docstring)."""
     check_option("method", method, Method)
@@ -605,7 +607,7 @@ def solve_exact(
         )
     with torch.no_grad():
         rs = row_space(p)
-        idx, mask, feasible, optimal = select_active_set(rs, p.G, method, rtol, max_iter, compile)
+        idx, mask, feasible, optimal = select_active_set(rs, p.G, method, rtol, max_iter)
     z, lamA = _kkt_solve(p, idx, mask)
     lamA = lamA.detach() * mask
     multipliers = torch.zeros(B, k, dtype=p.q.dtype, device=dev).scatter_add_(1, idx, lamA)
