@@ -18,7 +18,8 @@
    (`Integrator.step`) and the rest (target, masks, bookkeeping), car, batch 256, without gradients.
 3. **The QP on real closed-loop states**: the QPs the three-obstacle car's layer posed during a rollout
    (batch 1024, 8 rows, 3 variables), solved again by the exact backend (eager), by the fixed-candidate-list
-   solver of the compiled period (`solve_fixed`, through `torch.compile`) and by qpth (its default
+   solver of the compiled period (`solve_fixed`, through `torch.compile`), by `qp.solve(compile=True)` (the
+   public compiled solve, `hdsc_torch.qp._compiled`) and by qpth (its default
    settings, `QPFunction()`, and the package's qpth backend), forward and forward + backward, and the
    accuracy of each against quadprog.
 4. With `--memory`: the peak resident memory of one 8 s car training rollout (800 periods, batch 256,
@@ -273,6 +274,9 @@ def real_qp_table(car: SafetyLearner) -> None:
 
     fixed_compiled = torch.compile(fixed, dynamic=False)
 
+    def exact_compiled(Q, q, G, h):
+        return qp.solve(Q, q, G, h, backend="exact", compile=True).z
+
     def qpth_backend(Q, q, G, h):
         return qp.solve(Q, q, G, h, backend="qpth").z
 
@@ -298,9 +302,14 @@ def real_qp_table(car: SafetyLearner) -> None:
     time_qp(fixed_compiled, inputs[:1], 1, True)
     time_qp(fixed_compiled, inputs[:1], 1, False)
     compile_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    time_qp(exact_compiled, inputs[:1], 1, True)
+    time_qp(exact_compiled, inputs[:1], 1, False)
+    solve_s = time.perf_counter() - t0
     for label, fn in (
         ("exact (eager)", exact),
         (f"exact, fixed candidate list, compiled ({compile_s:.0f} s to compile)", fixed_compiled),
+        (f"exact, `solve(compile=True)` ({solve_s:.0f} s to compile)", exact_compiled),
         ("qpth (QPFunction(), defaults)", qpth_default),
         ("qpth backend", qpth_backend),
     ):
@@ -312,7 +321,7 @@ def real_qp_table(car: SafetyLearner) -> None:
                 for inp, r, f in zip(inputs, ref, feasible, strict=True)
             )
         rows.append((label, f, fb, err))
-    qpth_fb = rows[2][2]
+    qpth_fb = rows[3][2]
     for label, f, fb, err in rows:
         print(f"| {label} | {1e3 * f:.2f} | {1e3 * fb:.2f} | {qpth_fb / fb:.1f} | {err:.1e} |")
 

@@ -17,7 +17,7 @@ import torch
 from hdsc_torch.qp import COMPILED_ENUMERATION_MAX_SETS, count_candidate_sets, solve
 from hdsc_torch.qp._common import validate
 from hdsc_torch.qp._compiled import solve_compiled
-from hdsc_torch.qp.testing import infeasible_safety_qp, quadprog_reference, safety_qp
+from hdsc_torch.qp.testing import generic_qp, infeasible_safety_qp, quadprog_reference, safety_qp
 
 F64 = torch.float64
 
@@ -58,6 +58,16 @@ def test_programs_match_quadprog_and_the_eager_backend(m, nb, method):
     assert lam_err.max() <= 1e-7
     assert torch.equal(sol.active, eager.active)
     assert sol.max_violation.max() <= 1e-9 * (1 + h.abs().max())
+
+
+@pytest.mark.parametrize("n,k", [(5, 12), (8, 20)])
+def test_larger_generic_problems(n, k):
+    """Beyond the safety layer's sizes: the dual method on 5 and 8 slots (n = 8 takes LAPACK's inverse)."""
+    Q, q, G, h = generic_qp(200, n, k, seed=n + k)
+    z_ref, _, feas = quadprog_reference(Q, q, G, h)
+    sol = programs(Q, q, G, h)
+    assert torch.equal(sol.feasible, torch.from_numpy(feas))
+    assert rel_err(sol.z[sol.feasible], z_ref[feas]).max() <= 1e-8
 
 
 def test_auto_enumerates_up_to_the_threshold_and_runs_the_dual_method_beyond():
@@ -169,3 +179,18 @@ def test_compiled_programs_equal_their_functions(method):
     torch.testing.assert_close(sol.z, ref.z, rtol=0, atol=1e-12)
     for name, a, b in zip("QqGh", gsol, gref, strict=True):
         torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12, msg=f"gradient of {name}")
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+@pytest.mark.filterwarnings("ignore::DeprecationWarning")
+@pytest.mark.parametrize("method", ["enumerate", "dual"])
+def test_compiled_on_cuda_matches_cpu(method):
+    Q, q, G, h = safety_qp(256, 5, m=3, seed=6)
+    ref = programs(Q, q, G, h, method=method)
+    args = [t.cuda().requires_grad_() for t in (Q, q, G, h)]
+    sol = solve(*args, method=method, compile=True)
+    assert sol.z.device.type == "cuda" and sol.feasible.device.type == "cuda"
+    assert torch.equal(sol.feasible.cpu(), ref.feasible)
+    torch.testing.assert_close(sol.z.cpu(), ref.z, rtol=0, atol=1e-8)
+    sol.z.sum().backward()
+    assert all(torch.isfinite(a.grad).all() for a in args)

@@ -50,7 +50,11 @@ sample with `feasible = False`, `z` has no meaning and carries zero gradient.
   candidate set when that is cheap (at most `ENUMERATION_MAX_SETS` sets: the safety QP, `n = 3` with up
   to 9 rows, has 28–70), else by a batched Goldfarb–Idnani dual active-set method — without gradient
   tracking, in float64, then does the one differentiable KKT solve. Detects infeasibility. Matches
-  quadprog to 1e-11 on the tests' instances. See `hdsc_torch.qp._exact`.
+  quadprog to 1e-11 on the tests' instances. See `hdsc_torch.qp._exact`. With `compile=True` the same
+  backend runs as compiled fixed-shape programs (the enumeration on a fixed candidate list, or the dual
+  method on `min(n, k)` slots inside one `torch.while_loop`; `hdsc_torch.qp._compiled`): on the safety
+  layer's sizes at batch 1,024 1.2–5.4× faster than eager once compiled (`benchmarks/qp.py --sweep`),
+  after one compilation per batch shape and row structure.
 * `"qpth"`: `qpth.qp.QPFunction` (a batched interior-point method, OptNet) in float64 with its forward
   and backward, configured for accuracy, each answer certified against a verified KKT point, uncertified
   samples screened for infeasibility and retried on rescaled problems; non-finite results replaced.
@@ -133,7 +137,7 @@ def solve(
             (`torch.compile`; `hdsc_torch.qp._compiled`): the same active sets, flags and gradients as
             the eager backend (the enumeration on a fixed candidate list up to
             `COMPILED_ENUMERATION_MAX_SETS` sets, else the dual method on `min(n, k)` slots inside one
-            `torch.while_loop`), about 2–5× faster at batch 1,024 once compiled. Each new batch shape,
+            `torch.while_loop`), 1.2–5.4× faster at batch 1,024 once compiled. Each new batch shape,
             row structure or gradient mode is one more compilation (15–35 s on 2 CPU cores, read back
             from inductor's on-disk cache in later processes): for fixed shapes.
         max_iter: the dual method's iteration limit (default `10 (k + n) + 20`) or qpth's `maxIter`
