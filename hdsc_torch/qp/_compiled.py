@@ -15,15 +15,17 @@ makes one program of it per batch shape and row structure:
   `s = min(n, k)` *slots*: the active set is a list of at most `s` row indices with its `s × s` matrix
   `M̂_AA` (identity rows in free slots), solved by the unrolled LDLᵀ (`_exact.ldl_solve_pivots`); every
   sample still running takes one step per iteration, inside `torch.while_loop` (the loop body is compiled
-  once; the loop ends when no sample runs, or after `max_iter` steps).
+  once; the loop ends when no sample runs, or after `max_iter` steps), from the best dual-feasible set
+  of at most two rows (a 2-slot enumeration) rather than from `λ = 0`, which shortens the loop.
 
 Both then verify the chosen set (its multipliers solved again; primal and dual feasibility with the
 tolerances of `_rowspace`). Samples that do not verify (in the enumeration: the infeasible ones, and rare
 rounding ties), or whose dual method stopped on a numerical failure or the iteration limit, are repaired
 after the program by the eager backend's full enumeration of those samples: every answer passes the
 eager backend's KKT test (where the active set is not unique, the two may hold different valid sets).
-A second program does the differentiable solve on the chosen set, the eager
-backend's KKT solve (`_exact._kkt_solve`), so the gradients are the same implicit-function gradients.
+A second program does the differentiable solve on the chosen set, the eager backend's KKT solve
+(`_exact._kkt_solve`, one LU of the `(n + s)` KKT systems: the range-space solve is 10–100× less accurate,
+docs/devnotes/closed_loop.md §17), so the gradients are the same implicit-function gradients.
 
 Host synchronisations: the input checks (`_common.validate`), the problem's structure (one program, one
 transfer), and one transfer of two flags after the selection: whether some sample needs the repair, and
