@@ -46,6 +46,7 @@ import torch
 from torch.utils.checkpoint import checkpoint
 from tqdm.auto import tqdm
 
+from hdsc_torch._compile import allow_programs_per_function
 from hdsc_torch.integrators import Integrator
 from hdsc_torch.layer import SafetyResult
 from hdsc_torch.systems.base import ControlAffineSDE
@@ -301,10 +302,7 @@ def _compiled_period(device_type: str = "cpu") -> Callable:
     from the cache, in a second process, to the eager rollout."""
     key = "cpu" if device_type == "cpu" else "other"
     if key not in _COMPILED:
-        config = torch._dynamo.config
-        for name in ("recompile_limit", "cache_size_limit"):
-            if hasattr(config, name) and getattr(config, name) < 64:
-                setattr(config, name, 64)
+        allow_programs_per_function()
         from torch._inductor import config as inductor
 
         inductor.unsafe_marked_cacheable_functions = {

@@ -9,6 +9,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from _qp_helpers import rel_err, single_thread  # noqa: F401 (single_thread: autouse)
 
 from hdsc_torch.qp import ENUMERATION_MAX_SETS, QPSolution, count_candidate_sets, solve
 from hdsc_torch.qp.testing import (
@@ -19,21 +20,6 @@ from hdsc_torch.qp.testing import (
 )
 
 F64 = torch.float64
-
-
-@pytest.fixture(autouse=True, scope="module")
-def _single_thread():
-    """These batches are small: run them on one thread. (On the 2-core VM this was written on, waking the
-    second OpenMP thread can stall for milliseconds per operation and made this file 8x slower.)"""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
-def rel_err(z: torch.Tensor, z_ref: np.ndarray) -> np.ndarray:
-    zn = z.detach().cpu().double().numpy()
-    return np.abs(zn - z_ref).max(-1) / (1.0 + np.abs(z_ref).max(-1))
 
 
 def kkt_residual(sol: QPSolution, Q, q, G, h) -> torch.Tensor:

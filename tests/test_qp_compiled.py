@@ -13,6 +13,7 @@ import shutil
 import numpy as np
 import pytest
 import torch
+from _qp_helpers import rel_err, single_thread  # noqa: F401 (single_thread: autouse)
 
 from hdsc_torch.qp import COMPILED_ENUMERATION_MAX_SETS, count_candidate_sets, solve
 from hdsc_torch.qp._common import validate
@@ -20,19 +21,6 @@ from hdsc_torch.qp._compiled import solve_compiled
 from hdsc_torch.qp.testing import generic_qp, infeasible_safety_qp, quadprog_reference, safety_qp
 
 F64 = torch.float64
-
-
-@pytest.fixture(autouse=True, scope="module")
-def _single_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
-def rel_err(z: torch.Tensor, z_ref: np.ndarray) -> np.ndarray:
-    zn = z.detach().cpu().double().numpy()
-    return np.abs(zn - z_ref).max(-1) / (1.0 + np.abs(z_ref).max(-1))
 
 
 def programs(*args, method="auto", **kw):

@@ -38,7 +38,6 @@ traced by dynamo and run as a Python loop): the reference the tests hold the com
 
 from __future__ import annotations
 
-import itertools
 import math
 from dataclasses import dataclass
 
@@ -46,11 +45,12 @@ import torch
 from torch import Tensor
 from torch._higher_order_ops.while_loop import while_loop
 
+from hdsc_torch._compile import allow_programs_per_function
+
 from ._common import Problem, QPSolution, check_pd, finish, unconstrained
 from ._exact import (
     Method,
     _candidate_list,
-    _has_matching,
     _kkt_solve,
     _raw_count,
     _select_enumerate,
@@ -59,6 +59,8 @@ from ._exact import (
     enumerate_dual_kernel_t,
     ldl_solve_pivots,
     solve_exact,
+    structure_keys,
+    structure_packed,
 )
 from ._rowspace import (
     LAMBDA_RTOL,
@@ -66,7 +68,6 @@ from ._rowspace import (
     PIVOT_TOL,
     ZERO_ROW_TOL,
     row_space,
-    small_matmul,
 )
 
 __all__ = ["COMPILED_ENUMERATION_MAX_SETS", "solve_compiled"]
@@ -322,20 +323,6 @@ def _dual_slots(
     return slot, torch.where(status == 0, 3, status).to(torch.int8)
 
 
-def _structure_program(G: Tensor) -> Tensor:
-    """The tensor part of `_exact._structure` (each row's column support, the rows parallel in every
-    sample), packed into one `(k + k², )` tensor for one host transfer."""
-    n = G.shape[-1]
-    nz = (G != 0).any(0)
-    weights = 2 ** torch.arange(n, device=G.device, dtype=torch.int64)
-    support = (nz.to(torch.int64) * weights).sum(-1)
-    G0 = G[0]
-    const = (G[:1] == G).all(0).all(-1) & (G0.abs().sum(-1) > 0)
-    Gn = G0 / G0.norm(dim=-1, keepdim=True).clamp_min(1e-300)
-    par = (small_matmul(Gn, Gn.T).abs() >= 1.0 - 1e-12) & const.unsqueeze(0) & const.unsqueeze(1)
-    return torch.cat([support, torch.triu(par, diagonal=1).reshape(-1).to(torch.int64)])
-
-
 def _select_program(
     Q: Tensor,
     q: Tensor,
@@ -392,37 +379,18 @@ def _kkt_program(
     return z, multipliers.clamp_min(0.0), active
 
 
-def _small_sets(
-    k: int, n: int, support: tuple[int, ...], pairs: tuple[tuple[int, int], ...], size: int
-) -> tuple[tuple[int, ...], ...]:
-    """The candidate sets of at most `size` rows (`_exact._candidate_list`'s rules), without listing the
-    larger ones (for n = 8, 20 rows there are 263,950)."""
-    forbidden = set(pairs)
-    out = [
-        rows
-        for r in range(size + 1)
-        for rows in itertools.combinations(range(k), r)
-        if not any((a, b) in forbidden for a, b in itertools.combinations(rows, 2))
-        and _has_matching(rows, support, n)
-    ]
-    return tuple(out)
-
-
 _PROGRAMS: dict[str, object] = {}
-_FUNCTIONS = {"select": _select_program, "kkt": _kkt_program, "structure": _structure_program}
+_FUNCTIONS = {"select": _select_program, "kkt": _kkt_program, "structure": structure_packed}
 
 
 def _program(name: str, eager: bool):
-    """`_select_program`, `_kkt_program` or `_structure_program`, through `torch.compile` (fixed shapes,
-    one graph) unless `eager`. Every problem shape, structure and gradient mode is a program of the same
-    code object: dynamo's limit of programs per code object is raised to 64, as for the compiled period."""
+    """`_select_program`, `_kkt_program` or `_exact.structure_packed`, through `torch.compile` (fixed
+    shapes, one graph) unless `eager`. Every problem shape, structure and gradient mode is a program of
+    the same code object (`allow_programs_per_function`)."""
     if eager:
         return _FUNCTIONS[name]
     if name not in _PROGRAMS:
-        config = torch._dynamo.config
-        for attr in ("recompile_limit", "cache_size_limit"):
-            if hasattr(config, attr) and getattr(config, attr) < 64:
-                setattr(config, attr, 64)
+        allow_programs_per_function()
         _PROGRAMS[name] = torch.compile(_FUNCTIONS[name], dynamic=False, fullgraph=True)
     return _PROGRAMS[name]
 
@@ -443,9 +411,7 @@ def solve_compiled(
     dev = p.q.device
     with torch.no_grad():
         Q, q, G, h = (t.detach().to(torch.float64) for t in (p.Q, p.q, p.G, p.h))
-        packed = _program("structure", eager)(G).tolist()
-        support = tuple(packed[:k])
-        pairs = tuple((i, j) for i in range(k) for j in range(k) if packed[k + i * k + j])
+        support, pairs = structure_keys(_program("structure", eager)(G).tolist(), k)
         slots = min(n, k)
         sets = None
         if method == "enumerate" or (
@@ -456,7 +422,7 @@ def solve_compiled(
                 sets = None
         dual = sets is None
         if dual:  # the dual method's start: the best set of at most two rows
-            sets = _small_sets(k, n, support, pairs, min(2, slots))
+            sets = _candidate_list(k, n, support, pairs, 2)
         tb = _table(sets, k, min(2, slots) if dual else slots, dev)
         sup = (G != 0).any(0).to(torch.float64)
         iters = max_iter if max_iter is not None else 10 * (k + n) + 20

@@ -119,19 +119,27 @@ def _structure(G: Tensor) -> tuple[tuple[int, ...], tuple[tuple[int, int], ...]]
     Only rows that are the same in every sample (box rows, say) are tested for parallelism: cheap, and
     sound (a pair is pruned only if it is dependent in every sample)."""
     with torch.no_grad():
-        n = G.shape[-1]
-        nz = (G != 0).any(0)  # (k, n)
-        weights = 2 ** torch.arange(n, device=G.device, dtype=torch.int64)
-        support = (nz.to(torch.int64) * weights).sum(-1)  # (k,)
-        G0 = G[0].to(torch.float64)
-        const = (G[:1] == G).all(0).all(-1) & (G0.abs().sum(-1) > 0)  # (k,)
-        Gn = G0 / G0.norm(dim=-1, keepdim=True).clamp_min(1e-300)
-        par = ((Gn @ Gn.T).abs() >= 1.0 - 1e-12) & const.unsqueeze(0) & const.unsqueeze(1)
-        par = torch.triu(par, diagonal=1)
-        k = par.shape[0]
-        packed = torch.cat([support, par.reshape(-1).to(torch.int64)]).tolist()
-        pairs = tuple((i, j) for i in range(k) for j in range(k) if packed[k + i * k + j])
-        return tuple(packed[:k]), pairs
+        return structure_keys(structure_packed(G).tolist(), G.shape[1])
+
+
+def structure_packed(G: Tensor) -> Tensor:
+    """The tensor part of `_structure`, packed into one `(k + k²,)` int64 tensor for one host transfer
+    (tensor code only, so that `hdsc_torch.qp._compiled` compiles it)."""
+    n = G.shape[-1]
+    nz = (G != 0).any(0)  # (k, n)
+    weights = 2 ** torch.arange(n, device=G.device, dtype=torch.int64)
+    support = (nz.to(torch.int64) * weights).sum(-1)  # (k,)
+    G0 = G[0].to(torch.float64)
+    const = (G[:1] == G).all(0).all(-1) & (G0.abs().sum(-1) > 0)  # (k,)
+    Gn = G0 / G0.norm(dim=-1, keepdim=True).clamp_min(1e-300)
+    par = (small_matmul(Gn, Gn.T).abs() >= 1.0 - 1e-12) & const.unsqueeze(0) & const.unsqueeze(1)
+    return torch.cat([support, torch.triu(par, diagonal=1).reshape(-1).to(torch.int64)])
+
+
+def structure_keys(packed: list[int], k: int) -> tuple[tuple[int, ...], tuple[tuple[int, int], ...]]:
+    """`structure_packed`'s list → `(support, pairs)`, the keys of `_candidate_list`."""
+    pairs = tuple((i, j) for i in range(k) for j in range(k) if packed[k + i * k + j])
+    return tuple(packed[:k]), pairs
 
 
 def _has_matching(rows: tuple[int, ...], support: tuple[int, ...], n: int) -> bool:
@@ -152,9 +160,11 @@ def _has_matching(rows: tuple[int, ...], support: tuple[int, ...], n: int) -> bo
 
 @lru_cache(maxsize=64)
 def _candidate_list(
-    k: int, n: int, support: tuple[int, ...], pairs: tuple[tuple[int, int], ...]
+    k: int, n: int, support: tuple[int, ...], pairs: tuple[tuple[int, int], ...], max_size: int | None = None
 ) -> tuple[tuple[int, ...], ...]:
-    slots = min(n, k)
+    """The candidate active sets, by size: no two rows of `pairs`, and a matching of the rows to distinct
+    columns of their supports; at most `min(n, k)` rows, or `max_size`."""
+    slots = min(n, k) if max_size is None else min(n, k, max_size)
     forbidden = set(pairs)
     out: list[tuple[int, ...]] = []
     for size in range(slots + 1):
