@@ -41,7 +41,7 @@ from torch._dynamo.utils import counters
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # runs from a checkout without installing
 
-from hdsc_torch import qp
+from hdsc_torch import qp, sim
 from hdsc_torch.experiment import load_config
 from hdsc_torch.integrators import Integrator
 from hdsc_torch.layer import SafetyLayer
@@ -272,7 +272,10 @@ def real_qp_table(car: SafetyLearner) -> None:
         Q_inv = torch.diag_embed(1.0 / torch.diagonal(Q, dim1=-2, dim2=-1))
         return qp_exact.solve_fixed(qp_common.Problem(Q, q, G, h), table, Q_inv).z
 
-    fixed_compiled = torch.compile(fixed, dynamic=False)
+    # compiled as the period compiles it (`hdsc_torch.sim`: the C++ wrapper on CPU), since that is where
+    # the closed loop runs this solver
+    options = dict(sim._CPU_OPTIONS) if inputs[0][1].device.type == "cpu" else None
+    fixed_compiled = torch.compile(fixed, dynamic=False, options=options)
 
     def exact_compiled(Q, q, G, h):
         return qp.solve(Q, q, G, h, backend="exact", compile=True).z

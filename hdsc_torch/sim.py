@@ -277,8 +277,13 @@ _COND = "torch.ops.higher_order.cond"
 #: forward + backward period took 1.38–1.48 ms against 1.96–2.25 ms, measured interleaved, for 20 % more
 #: compile time (176 s against 146 s cold; docs/devnotes/closed_loop.md §15). The asserts check inductor's
 #: own bookkeeping, not the user's data; tests/test_compiled.py holds the program to the eager path.
+#: `cpp_wrapper_build_separate` compiles the C++ wrapper and the kernels as two units instead of one: the
+#: default fit's training program (car, batch 32) compiled cold in 72.6 s against 88.0 s (C++ compilation
+#: 21.8 s against 46.4 s), and its steps, read back from the cache and interleaved over 5 processes each,
+#: took a median 1.634 s against 1.615 s for 800 periods (docs/devnotes/closed_loop.md §18).
 _CPU_OPTIONS = {
     "cpp_wrapper": True,
+    "cpp_wrapper_build_separate": True,
     "size_asserts": False,
     "alignment_asserts": False,
     "scalar_asserts": False,

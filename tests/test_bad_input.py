@@ -122,9 +122,12 @@ FIT = [
 ]
 
 
-@pytest.fixture
-def files(tmp_path: Path) -> dict[str, str]:
-    """Bad files the cases name: a truncated checkpoint, a layer file, a text file, missing paths."""
+@pytest.fixture(scope="module")
+def files(tmp_path_factory: pytest.TempPathFactory) -> dict[str, str]:
+    """Bad files the cases name: a truncated checkpoint, a layer file, a text file, missing paths. Made once
+    per module (building the layer traces its four towers, about 2 s): the cases only read them, and
+    write their own runs under their own `tmp_path`."""
+    tmp_path = tmp_path_factory.mktemp("bad_files")
     truncated = tmp_path / "truncated.ckpt"
     truncated.write_bytes(b"PK\x03\x04" + b"\x00" * 40)
     layer = SafetyLayer.from_config(smoke()["model"]["layer"])
@@ -243,8 +246,9 @@ EVALUATE = [
 ]
 
 
-@pytest.fixture
-def eval_files(files: dict[str, str], tmp_path: Path) -> dict[str, str]:
+@pytest.fixture(scope="module")
+def eval_files(files: dict[str, str], tmp_path_factory: pytest.TempPathFactory) -> dict[str, str]:
+    tmp_path = tmp_path_factory.mktemp("bad_eval_files")
     layer = SafetyLayer.from_config(smoke()["model"]["layer"])
     payload = torch.load(files["layer_file"], weights_only=True)
     payload["state_dict"]["barriers.0.class_k.0.log_k"] = torch.tensor(math.nan, dtype=torch.float64)

@@ -95,24 +95,30 @@ class _RowSpaceT:
     zero_infeasible: Tensor  # (B,) bool
 
 
-def _row_space_t(Q: Tensor, q: Tensor, G: Tensor, h: Tensor) -> tuple[_RowSpaceT, Tensor]:
+def _row_space_t(Qt: Tensor, qt: Tensor, Gt: Tensor, ht: Tensor) -> tuple[_RowSpaceT, Tensor]:
     """`_rowspace.row_space_unchecked` with the batch last, and whether each `Q` is positive definite:
 
-        z₀ = −Q⁻¹q,  M = G Q⁻¹ Gᵀ,  r = G z₀ − h,  then rows normalised to unit `Q⁻¹`-norm.
+        z₀ = −Q⁻¹q,  M = G Q⁻¹ Gᵀ,  r = G z₀ − h,  then rows normalised to unit `Q⁻¹`-norm,
 
-    The batch is the last dimension (`(n, n, B)`, `(k, n, B)`), the layout of the enumeration kernel and
-    of the dual loop: there every per-sample scalar (a pivot, a step length) is a contiguous `(B,)` row,
-    which the compiled C++ vectorises across samples (with the batch first, inductor loops over the
-    samples and vectorises only the short row dimension: the dual loop's step measured 1.2–1.4 ms
-    against 0.9 ms at n = 4, 12 rows, batch 1,024)."""
-    Qt, Gt = Q.permute(1, 2, 0).contiguous(), G.permute(1, 2, 0).contiguous()  # (n, n, B), (k, n, B)
-    qt, ht = q.T.contiguous(), h.T.contiguous()  # (n, B), (k, B)
+    from contiguous batch-last inputs `Qt (n, n, B)`, `qt (n, B)`, `Gt (k, n, B)`, `ht (k, B)`.
+
+    The batch is the last dimension, the layout of the enumeration kernel and of the dual loop: there
+    every per-sample scalar (a pivot, a step length) is a contiguous `(B,)` row, which the compiled C++
+    vectorises across samples (with the batch first, inductor loops over the samples and vectorises only
+    the short row dimension: the dual loop's step measured 1.2–1.4 ms against 0.9 ms at n = 4, 12 rows,
+    batch 1,024). The inputs arrive transposed (`solve_compiled` does it, eagerly): inductor lays out a
+    program's loops by its inputs' strides, and from batch-first inputs it computed `M̂` with the batch
+    outermost even through a `.contiguous()` copy (2.8 ms at n = 4, 12 rows, batch 1,024)."""
     Q_inv, pd = _spd_inverse_t(Qt)  # (n, n, B)
-    W = (Q_inv.unsqueeze(1) * Gt.unsqueeze(0)).sum(2)  # (n, k, B): Q⁻¹Gᵀ
-    M = (Gt.unsqueeze(1) * W.permute(1, 0, 2).unsqueeze(0)).sum(2)  # (k, k, B)
+    n = Qt.shape[0]
+    # the products over the n columns as unrolled sums of elementwise terms (n ≤ 6 here, or LAPACK's
+    # inverse above): no reduction whose loop inductor could move innermost
+    W = _contract_t([Q_inv[:, t].unsqueeze(1) for t in range(n)], [Gt[:, t].unsqueeze(0) for t in range(n)])
+    # W (n, k, B) = Q⁻¹Gᵀ, then M (k, k, B) = G W
+    M = _contract_t([Gt[:, t].unsqueeze(1) for t in range(n)], [W[t].unsqueeze(0) for t in range(n)])
     M = 0.5 * (M + M.transpose(0, 1))
-    z0 = -(Q_inv * qt.unsqueeze(0)).sum(1)  # (n, B)
-    r = (Gt * z0.unsqueeze(0)).sum(1) - ht  # (k, B)
+    z0 = -_contract_t([Q_inv[:, t] for t in range(n)], [qt[t] for t in range(n)])  # (n, B)
+    r = _contract_t([Gt[:, t] for t in range(n)], [z0[t] for t in range(n)]) - ht  # (k, B)
     d = M.diagonal(dim1=0, dim2=1).T  # (k, B)
     zero_row = ~(d > ZERO_ROW_TOL)
     sc = torch.where(zero_row, 0.0, d.clamp_min(ZERO_ROW_TOL).rsqrt())
@@ -125,6 +131,14 @@ def _row_space_t(Q: Tensor, q: Tensor, G: Tensor, h: Tensor) -> tuple[_RowSpaceT
         zero_infeasible=(zero_row & (ht < 0)).any(0),
     )
     return rs, pd
+
+
+def _contract_t(a: list[Tensor], b: list[Tensor]) -> Tensor:
+    """Σ_t a[t] · b[t] (broadcast), summed term by term in order."""
+    out = a[0] * b[0]
+    for at, bt in zip(a[1:], b[1:], strict=True):
+        out = out + at * bt
+    return out
 
 
 def _spd_inverse_t(Q: Tensor) -> tuple[Tensor, Tensor]:
@@ -324,10 +338,10 @@ def _dual_slots(
 
 
 def _select_program(
-    Q: Tensor,
-    q: Tensor,
-    G: Tensor,
-    h: Tensor,
+    Qt: Tensor,
+    qt: Tensor,
+    Gt: Tensor,
+    ht: Tensor,
     rows: Tensor,
     mflat: Tensor,
     vflat: Tensor,
@@ -336,15 +350,16 @@ def _select_program(
     max_iter: int,
     dual: bool,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
-    """The selection (float64, no gradients): `(slot (B, s), feasible, optimal, redo, flags)`.
+    """The selection (float64, no gradients) from the batch-last problem (`_row_space_t`): `(slot (B, s),
+    feasible, optimal, redo, flags)`.
 
     Without `dual`: the dual-feasible candidate of greatest objective of the candidate table (`rows`,
     every candidate set). With `dual`: the dual method on slots (`support (k, n)`), started from the
     table's best candidate (`rows`: the sets of at most two rows). `redo`: the samples the repair must
     enumerate. `flags (2,)`: whether any sample needs the repair and whether some sample's `Q` is not
     positive definite (one host transfer for both)."""
-    k, n = h.shape[1], q.shape[1]
-    rs, pd = _row_space_t(Q, q, G, h)
+    k, n = ht.shape[0], qt.shape[0]
+    rs, pd = _row_space_t(Qt, qt, Gt, ht)
     Mt = rs.M.reshape(k * k, -1)
     chosen, lam = enumerate_dual_kernel_t(Mt, rs.r, rs.habs, rs.z0n, mflat, vflat, rows.shape[0], rtol)
     if not dual:
@@ -382,6 +397,18 @@ def _kkt_program(
 _PROGRAMS: dict[str, object] = {}
 _FUNCTIONS = {"select": _select_program, "kkt": _kkt_program, "structure": structure_packed}
 
+#: inductor's options for the selection: materialise an intermediate once it is read twice or holds 10
+#: operations (inductor's CPU defaults: 4 reads, 50 operations, 12 accumulated reads), rather than
+#: recompute it inside each consumer. The dual loop's step reads its pivots and directions many times:
+#: at n = 4, 12 rows, batch 1,024 the selection took 15.05 ms against 21.58 ms with the defaults, and
+#: the enumeration of 88 sets at n = 3, 10 rows 3.16 ms against 3.49 ms (interleaved, one process, the
+#: same sets chosen; docs/devnotes/closed_loop.md §18)
+_SELECT_OPTIONS = {
+    "realize_cpu_opcount_threshold": 10,
+    "realize_reads_threshold": 2,
+    "realize_cpu_acc_reads_threshold": 4,
+}
+
 
 def _program(name: str, eager: bool):
     """`_select_program`, `_kkt_program` or `_exact.structure_packed`, through `torch.compile` (fixed
@@ -391,7 +418,8 @@ def _program(name: str, eager: bool):
         return _FUNCTIONS[name]
     if name not in _PROGRAMS:
         allow_programs_per_function()
-        _PROGRAMS[name] = torch.compile(_FUNCTIONS[name], dynamic=False, fullgraph=True)
+        options = _SELECT_OPTIONS if name == "select" else None
+        _PROGRAMS[name] = torch.compile(_FUNCTIONS[name], dynamic=False, fullgraph=True, options=options)
     return _PROGRAMS[name]
 
 
@@ -427,7 +455,10 @@ def solve_compiled(
         sup = (G != 0).any(0).to(torch.float64)
         iters = max_iter if max_iter is not None else 10 * (k + n) + 20
         select = _program("select", eager)
-        args = (Q, q, G, h, tb.rows, tb.mflat, tb.vflat, sup, rtol, iters, dual)
+        # batch last, transposed here rather than inside the program (see `_row_space_t`)
+        Qt, Gt = Q.permute(1, 2, 0).contiguous(), G.permute(1, 2, 0).contiguous()
+        qt, ht = q.T.contiguous(), h.T.contiguous()
+        args = (Qt, qt, Gt, ht, tb.rows, tb.mflat, tb.vflat, sup, rtol, iters, dual)
         slot, feasible, optimal, redo, flags = select(*args)
         any_redo, not_pd = flags.tolist()
         if not_pd:

@@ -44,14 +44,17 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import torch
-from qpth.qp import QPFunction
 from torch import Tensor
 
 from ._common import Problem, QPSolution, finish, unconstrained
 from ._exact import select_active_set
 from ._rowspace import RowSpace, Verdict, row_space, verify
+
+if TYPE_CHECKING:
+    from qpth.qp import QPFunction
 
 __all__ = ["solve_qpth"]
 
@@ -175,6 +178,10 @@ def solve_qpth(
         return finish(p, p.q.new_zeros(0, n), none, p.q.new_zeros(0, k), empty, none)
     with torch.no_grad():
         rs = row_space(p)  # raises ValueError if Q is not positive definite
+    # imported here, not at the top: qpth imports cvxpy (and through it scipy.signal), about 1 s of every
+    # process's start (`python -X importtime`), for a backend only the comparisons and tests choose
+    from qpth.qp import QPFunction
+
     fn = QPFunction(eps=eps, verbose=-1, notImprovedLim=not_improved_lim, maxIter=max_iter, check_Q_spd=True)
     f64 = {"dtype": torch.float64, "device": dev}
     run = _Pass(
