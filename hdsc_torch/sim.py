@@ -38,7 +38,6 @@ combines them into a per-trajectory crossing probability (`docs/theory.md` §8).
 from __future__ import annotations
 
 import math
-import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
@@ -46,7 +45,7 @@ import torch
 from torch.utils.checkpoint import checkpoint
 from tqdm.auto import tqdm
 
-from hdsc_torch._compile import allow_programs_per_function
+from hdsc_torch._compile import allow_programs_per_function, silence_torch_deprecation
 from hdsc_torch.integrators import Integrator
 from hdsc_torch.layer import SafetyResult
 from hdsc_torch.systems.base import ControlAffineSDE
@@ -315,12 +314,7 @@ def _compiled_period(device_type: str = "cpu") -> Callable:
             **inductor.unsafe_marked_cacheable_functions,
         }
         options = _CPU_OPTIONS if key == "cpu" else None
-        # torch 2.13's inductor calls its own deprecated `torch._prims_common.check` while it lowers the
-        # period and warns the user about it (a FutureWarning in the middle of a fit's progress bar); the
-        # warning is torch's to fix, not the user's, so that one message is silenced
-        warnings.filterwarnings(
-            "ignore", message=r"`torch\._prims_common\.check` is deprecated", category=FutureWarning
-        )
+        silence_torch_deprecation()
         _COMPILED[key] = torch.compile(_period, dynamic=False, fullgraph=True, options=options)
     return _COMPILED[key]
 

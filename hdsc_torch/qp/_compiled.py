@@ -45,7 +45,7 @@ import torch
 from torch import Tensor
 from torch._higher_order_ops.while_loop import while_loop
 
-from hdsc_torch._compile import allow_programs_per_function
+from hdsc_torch._compile import allow_programs_per_function, silence_torch_deprecation
 
 from ._common import Problem, QPSolution, check_pd, finish, unconstrained
 from ._exact import (
@@ -395,15 +395,29 @@ def _kkt_program(
 
 
 _PROGRAMS: dict[str, object] = {}
-_FUNCTIONS = {"select": _select_program, "kkt": _kkt_program, "structure": structure_packed}
 
-#: inductor's options for the selection: materialise an intermediate once it is read twice or holds 10
-#: operations (inductor's CPU defaults: 4 reads, 50 operations, 12 accumulated reads), rather than
-#: recompute it inside each consumer. The dual loop's step reads its pivots and directions many times:
-#: at n = 4, 12 rows, batch 1,024 the selection took 15.05 ms against 21.58 ms with the defaults, and
-#: the enumeration of 88 sets at n = 3, 10 rows 3.16 ms against 3.49 ms (interleaved, one process, the
-#: same sets chosen; docs/devnotes/closed_loop.md §18)
-_SELECT_OPTIONS = {
+
+def _select_dual_program(*args) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """`_select_program` for the dual method (`dual=True` among `args`): a code object of its own, so
+    that it is compiled with `_SELECT_DUAL_OPTIONS`."""
+    return _select_program(*args)
+
+
+_FUNCTIONS = {
+    "select": _select_program,
+    "select_dual": _select_dual_program,
+    "kkt": _kkt_program,
+    "structure": structure_packed,
+}
+
+#: inductor's options for the dual method's selection: materialise an intermediate once it is read twice
+#: or holds 10 operations (inductor's CPU defaults: 4 reads, 50 operations, 12 accumulated reads), rather
+#: than recompute it inside each consumer: the loop's step reads its pivots and directions many times. At
+#: n = 4, 12 rows, batch 1,024 the selection took 15.05 ms against 21.58 ms with the defaults (interleaved,
+#: one process, the same sets chosen). The enumeration keeps the defaults: with these options its 212
+#: sets at n = 4, 10 rows took 36.7 ms against 18.4 for the dual method, where the defaults make it the
+#: faster (docs/devnotes/closed_loop.md §18).
+_SELECT_DUAL_OPTIONS = {
     "realize_cpu_opcount_threshold": 10,
     "realize_reads_threshold": 2,
     "realize_cpu_acc_reads_threshold": 4,
@@ -418,7 +432,8 @@ def _program(name: str, eager: bool):
         return _FUNCTIONS[name]
     if name not in _PROGRAMS:
         allow_programs_per_function()
-        options = _SELECT_OPTIONS if name == "select" else None
+        silence_torch_deprecation()
+        options = _SELECT_DUAL_OPTIONS if name == "select_dual" else None
         _PROGRAMS[name] = torch.compile(_FUNCTIONS[name], dynamic=False, fullgraph=True, options=options)
     return _PROGRAMS[name]
 
@@ -454,7 +469,7 @@ def solve_compiled(
         tb = _table(sets, k, min(2, slots) if dual else slots, dev)
         sup = (G != 0).any(0).to(torch.float64)
         iters = max_iter if max_iter is not None else 10 * (k + n) + 20
-        select = _program("select", eager)
+        select = _program("select_dual" if dual else "select", eager)
         # batch last, transposed here rather than inside the program (see `_row_space_t`)
         Qt, Gt = Q.permute(1, 2, 0).contiguous(), G.permute(1, 2, 0).contiguous()
         qt, ht = q.T.contiguous(), h.T.contiguous()
