@@ -111,8 +111,8 @@ def _row_space_t(Qt: Tensor, qt: Tensor, Gt: Tensor, ht: Tensor) -> tuple[_RowSp
     outermost even through a `.contiguous()` copy (2.8 ms at n = 4, 12 rows, batch 1,024)."""
     Q_inv, pd = _spd_inverse_t(Qt)  # (n, n, B)
     n = Qt.shape[0]
-    # the products over the n columns as unrolled sums of elementwise terms (n ≤ 6 here, or LAPACK's
-    # inverse above): no reduction whose loop inductor could move innermost
+    # the products over the n columns as unrolled sums of elementwise terms, for every n: no reduction
+    # whose loop inductor could move innermost
     W = _contract_t([Q_inv[:, t].unsqueeze(1) for t in range(n)], [Gt[:, t].unsqueeze(0) for t in range(n)])
     # W (n, k, B) = Q⁻¹Gᵀ, then M (k, k, B) = G W
     M = _contract_t([Gt[:, t].unsqueeze(1) for t in range(n)], [W[t].unsqueeze(0) for t in range(n)])
