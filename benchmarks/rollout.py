@@ -5,10 +5,12 @@
 
 1. **The period, eager against compiled**: milliseconds per control period of a training rollout
    (`Experiment.rollout`, `hdsc_torch.sim.simulate`) without gradients (`torch.no_grad`) and with them
-   (forward and backward of the training loss), for the three-obstacle car (configs/car_three_obstacles.yaml)
-   at each batch size of `--batches` and the elastic pendulum (configs/elastic_pendulum.yaml, batch 32, 4 RK4
-   sub-steps per period), and with `--arm` the coupled elastic arm's mode (b) loop
-   (configs/elastic_arm_policy.yaml: its policy and layer at its training batch, 6 RK4 sub-steps); eager
+   (forward and backward of the training loss), and for the car also of an evaluation rollout (no graph,
+   the Brownian-bridge crossing estimate: `Experiment.episode_rollout`), for the three-obstacle car
+   (configs/car_three_obstacles.yaml) at each batch size of `--batches` and the elastic pendulum
+   (configs/elastic_pendulum.yaml, batch 32, 4 RK4 sub-steps per period), and with `--arm` the coupled
+   elastic arm's mode (b) loop (configs/elastic_arm_policy.yaml: its policy and layer at its training
+   batch, 6 RK4 sub-steps); eager
    (`compile: false`) next to compiled (`compile: true`, `hdsc_torch.sim`, compiled periods), the ratio, and
    the compile time of each program (the first call's wall time less its periods at the measured rate), with
    the graphs inductor's on-disk cache gave back and those it compiled (a second run of this script reads
@@ -64,19 +66,30 @@ def arm_batch() -> int:
     return int(load_config(ROOT / "configs" / "elastic_arm_policy.yaml")["data"]["batch_size"])
 
 
-def rollout_seconds(m: SafetyLearner, batch: int, periods: int, grad: bool, compiled: bool) -> float:
-    """Wall seconds of one rollout of `periods` periods at `batch` (forward, or forward + backward)."""
-    m.experiment.compile = compiled
-    x0, noise = m.experiment.episodes(torch.arange(batch), spread=False)
+def rollout_seconds(m: SafetyLearner, batch: int, periods: int, grad: bool | str, compiled: bool) -> float:
+    """Wall seconds of one rollout of `periods` periods at `batch`: forward (`grad` False), forward +
+    backward (True), or `"eval"`: the evaluation rollout (`simulate(gradients=None)`, as
+    `Experiment.episode_rollout` runs it: no graph, the Brownian-bridge crossing estimate every period)."""
+    exp = m.experiment
+    exp.compile = compiled
+    x0, noise = exp.episodes(torch.arange(batch), spread=False)
     noise = noise[:periods]
     _sync(x0)
     start = time.perf_counter()
-    if grad:
-        traj = m.experiment.rollout(x0, noise, Backprop(state_grad_clip=m.state_grad_clip))
+    if grad == "eval":
+        with torch.no_grad():
+            controller, traced = exp.controller(x0)
+            barriers = [t.function for t in exp.layer.barriers]
+            sim.simulate(
+                exp.layer.system, controller, x0, periods * exp.dt, exp.dt, barriers,
+                integrator=exp.integrator, noise=noise, compile=traced, progress=False,
+            )  # fmt: skip
+    elif grad:
+        traj = exp.rollout(x0, noise, Backprop(state_grad_clip=m.state_grad_clip))
         m.loss_terms(traj)["total"].backward()
     else:
         with torch.no_grad():
-            m.experiment.rollout(x0, noise)
+            exp.rollout(x0, noise)
     _sync(x0)
     return time.perf_counter() - start
 
@@ -214,7 +227,7 @@ def main() -> None:
     if args.no_period:
         cases = []
     for name, m, batch, periods in cases:
-        for grad in (False, True):
+        for grad in ("eval", False, True) if m is car else (False, True):
             eager, _ = period_times(m, batch, periods, grad, compiled=False)
             before = dict(counters["inductor"])
             comp, seconds = period_times(m, batch, periods, grad, compiled=True)
@@ -222,7 +235,7 @@ def main() -> None:
                 k: counters["inductor"][k] - before.get(k, 0)
                 for k in ("fxgraph_cache_hit", "fxgraph_cache_miss")
             }
-            label = "fwd+bwd" if grad else "fwd"
+            label = {"eval": "none, bridge estimate (evaluation)", False: "fwd", True: "fwd+bwd"}[grad]
             print(
                 f"| {name} | {batch} | {label} | {eager:.2f} | {comp:.2f} | {eager / comp:.1f} "
                 f"| {seconds:.0f} | {cache['fxgraph_cache_hit']} hit, {cache['fxgraph_cache_miss']} missed |"

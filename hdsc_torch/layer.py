@@ -462,11 +462,24 @@ class SafetyLayer(nn.Module):
         feasible: torch.Tensor,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """`solve_traced`'s elastic path: the operator `hdsc_torch::elastic_resolve` re-solves the infeasible
-        samples eagerly (`_elastic_resolve`, as `solve` does), and its answer is kept there."""
-        u_el, delta_el = torch.ops.hdsc_torch.elastic_resolve(
-            self._elastic_key, feasible, rows.a, rows.b, rows.in_domain, rows.margin,
-            rows.lyapunov_in_domain, lyapunov_on, target, rows.c, rows.e,
-        )  # fmt: skip
+        samples eagerly (`_elastic_resolve`, as `solve` does), and its answer is kept there.
+
+        The operator is called only when some sample is infeasible: a `torch.cond` on `feasible.all()`,
+        whose other branch returns zeros (which `torch.where` then discards). Every call of the operator
+        crosses into Python (about 40–60 µs, forward and backward alike), in a period whose compiled
+        kernels take about 1 ms, for a path that runs in a few periods in a million."""
+        lyapunov = rows.c is not None
+        operands = (self._elastic_key, feasible, rows.a, rows.b, rows.in_domain, rows.margin)
+        operands += (rows.lyapunov_in_domain, lyapunov_on, target)
+        operands += (rows.c, rows.e) if lyapunov else ()
+
+        def resolve(*ops):
+            return torch.ops.hdsc_torch.elastic_resolve(*ops, *(() if lyapunov else (None, None)))
+
+        def feasible_everywhere(*ops):
+            return ops[8].new_zeros(ops[8].shape), ops[8].new_zeros(ops[8].shape[0])
+
+        u_el, delta_el = torch.cond(feasible.all(), feasible_everywhere, resolve, operands)
         return torch.where(feasible[:, None], u, u_el), torch.where(feasible, delta, delta_el)
 
     def _elastic_resolve(

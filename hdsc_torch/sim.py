@@ -17,9 +17,10 @@ batch every period, frozen trajectories included (no host synchronisation to com
 controls are recorded as 0.
 
 **Compiled periods.** With `compile=True` one period — the controller (towers → rows → QP), the control mask,
-the integrator and the barrier values at the new state — runs as a program compiled by `torch.compile` for the
-batch's shape, forward and backward. Its controller must be traceable (`SafetyLayer.solve_traced`: the active
-sets come from a candidate list fixed by the rows' structure, and nothing waits on the host). The eager path
+the integrator, the barrier values at the new state and, without gradients, the Brownian-bridge crossing
+estimate below — runs as a program compiled by `torch.compile` for the batch's shape, forward and backward.
+Its controller must be traceable (`SafetyLayer.solve_traced`: the active sets come from a candidate list
+fixed by the rows' structure, and nothing waits on the host). The eager path
 stays the reference; the tests hold the two to 1e−12 in states and gradients. What is rare in a closed loop
 has no Python branch on data either, and the program is compiled whole (`fullgraph`): where some sample's
 active-set candidate fails to verify, the QP's full test is a `torch.cond` in the program
@@ -31,8 +32,9 @@ processes reuse (`benchmarks/rollout.py` prints the compile time next to each fi
 
 Euler-type schemes miss crossings between period ends. For each period with h_k, h_{k+1} > 0 the
 Brownian-bridge estimate of the probability that h crossed zero in between is
-exp(−2 h_k h_{k+1} / (s_k² Δt)), s_k² = ‖∇h(x_k)ᵀ Σ(x_k)‖² the diffusion coefficient of h; `Rollout`
-combines them into a per-trajectory crossing probability (`docs/theory.md` §8).
+exp(−2 h_k h_{k+1} / (s_k² Δt)), s_k² = ‖∇h(x_k)ᵀ Σ(x_k)‖² the diffusion coefficient of h (∇h by
+`torch.func.grad`, inside the period); `Rollout` combines them into a per-trajectory crossing probability
+(`docs/theory.md` §8).
 """
 
 from __future__ import annotations
@@ -238,12 +240,17 @@ def simulate(
     return record.rollout(dt, integrator, bridge=gradients is None)
 
 
-def _period(controller, system, integrator, dt, barriers, x, alive, dW) -> dict[str, torch.Tensor]:
+def _period(
+    controller, system, integrator, dt, barriers, x, alive, dW, h_now=None
+) -> dict[str, torch.Tensor]:
     """One control period of every trajectory (differentiable): the control at x, the state after the
     period (frozen where not alive or not finite), the barrier values h_j there (B, K) and who is still
     alive after it (`alive_next`: alive, finite, and h_j > 0 for every j), with the controller's flags and
-    rows when it returns a `SafetyResult`. Only tensors in and out, so that `torch.compile` can take it
-    whole, the barrier functions included (nothing of a period is left to run eagerly around it)."""
+    rows when it returns a `SafetyResult`; given the barrier values `h_now` (B, K) at x, also the
+    Brownian-bridge crossing probabilities of the period (`crossing`, (B, K), 0 where a trajectory was not
+    alive or h_j ≤ 0 at either end). Only tensors in and out, so that `torch.compile` can take it whole,
+    the barrier functions and their gradients included (nothing of a period is left to run eagerly around
+    it)."""
     res = controller(x)
     u = res.u if isinstance(res, SafetyResult) else res
     u = torch.where(alive[:, None], u.to(x.dtype), torch.zeros((), dtype=x.dtype, device=x.device))
@@ -262,6 +269,9 @@ def _period(controller, system, integrator, dt, barriers, x, alive, dW) -> dict[
         out["margin"] = res.barrier_margin
         for name in FLAGS:
             out[name] = getattr(res, name) & alive
+    if h_now is not None:
+        p = _bridge_probability(barriers, system, x, h_now, h_next, dt)
+        out["crossing"] = torch.where((h_now > 0) & (h_next > 0) & alive[:, None], p, torch.zeros_like(p))
     return out
 
 
@@ -340,20 +350,18 @@ def _window(
     acc: dict[str, list] = {}
     h_now = _barrier_values(barriers, x)
     for k in range(len(dW)):
+        args = (controller, system, integrator, dt, barriers, x, alive, dW[k], h_now if bridge else None)
         if compiled and not torch.is_grad_enabled():
-            out = period(controller, system, integrator, dt, barriers, x, alive, dW[k])
+            out = period(*args)
         else:  # the eager towers' reference engine differentiates even without gradients asked for
             with torch.enable_grad():
-                out = period(controller, system, integrator, dt, barriers, x, alive, dW[k])
+                out = period(*args)
             if not torch.is_grad_enabled():
                 out = {key: v.detach() for key, v in out.items()}
         x_next, h_next, alive_next = out["x"], out["h"], out.pop("alive_next")
         if state_grad_clip is not None and x_next.requires_grad:
             x_next.register_hook(_clip_rows(state_grad_clip))
         out["alive"] = alive
-        if bridge:
-            p = _bridge_probability(barriers, system, x, h_now, h_next, dt)
-            out["crossing"] = torch.where((h_now > 0) & (h_next > 0) & alive[:, None], p, torch.zeros_like(p))
         for key, v in out.items():
             acc.setdefault(key, []).append(v)
         x, h_now, alive = x_next, h_next, alive_next
@@ -463,8 +471,10 @@ def _barrier_values(
 
 
 def _diffusion_of(h: Callable, system: ControlAffineSDE, x: torch.Tensor) -> torch.Tensor:
-    """s² = ‖∇h(x)ᵀ Σ(x)‖² (B,), without graph."""
-    with torch.enable_grad():
-        xg = x.detach().requires_grad_(True)
-        (g,) = torch.autograd.grad(h(xg).sum(), xg)
-    return (torch.einsum("bn,bnw->bw", g, system.diffusion(x)) ** 2).sum(dim=1)
+    """s² = ‖∇h(x)ᵀ Σ(x)‖² (B,), not differentiated further (x is detached). ∇h by `torch.func.grad` of
+    Σ_b h(x)_b (h acts row by row), which `torch.compile` traces into the period's program: an
+    `autograd.grad` would run eagerly after it, and cost as much as the compiled period itself (car,
+    batch 256: 1.34 ms of the evaluation's 3.1 ms per period, measured 2026-12-24)."""
+    xd = x.detach()
+    g = torch.func.grad(lambda z: h(z).sum())(xd)
+    return (torch.einsum("bn,bnw->bw", g, system.diffusion(xd)) ** 2).sum(dim=1)

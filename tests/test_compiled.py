@@ -186,6 +186,32 @@ def test_custom_system_compiled_equals_eager_through_every_branch(tmp_path):
     agree(saved["x"], saved["u"], saved["flags"], saved["grads"])
 
 
+def test_custom_system_without_gradients_compiled_equals_eager_with_the_bridge_estimate():
+    """The evaluation rollout (no gradients) of the user's system, where the noise reaches the barrier:
+    the Brownian-bridge crossing probabilities, whose ∇h is taken inside the compiled period
+    (`torch.func.grad`, `hdsc_torch.sim._diffusion_of`), must agree with the eager rollout's, and must not
+    all be 0 (the car's barriers see no noise, so its inference case above compares zeros)."""
+    system, barrier, layer = _custom_layer()
+    # the last two start 0.03 from the ball's boundary, where the crossing estimate is far from 0
+    x0 = torch.tensor([[0.3, -1.0], [0.2, -0.8], [0.0, 0.05], [-0.1, 0.0], [0.47, 0.0], [1.0, 0.53]], dtype=D)
+    assert layer.prepare_traced(x0)
+    out = {}
+    for compiled in (False, True):
+        controller = layer.solve_traced if compiled else layer.solve
+        with torch.no_grad():
+            out[compiled] = simulate(
+                system, controller, x0, 0.4, 0.01, [barrier.function],
+                generator=torch.Generator().manual_seed(3), compile=compiled,
+            )  # fmt: skip
+    eager, comp = out[False], out[True]
+    assert float(eager.bridge_probability.max()) > 1e-3
+    assert not bool(eager.flags["feasible"].all()), "the case must reach the elastic branch"
+    for name in ("x", "u", "h", "bridge_probability"):
+        err = _close(getattr(comp, name), getattr(eager, name))
+        assert err <= TOL, f"{name}: compiled and eager differ by {err:.2e}"
+    assert all(torch.equal(comp.flags[k], eager.flags[k]) for k in eager.flags)
+
+
 def test_elastic_operator_equals_the_eager_resolve_and_its_gradient():
     """`solve_traced` run eagerly (nothing compiled) where the hard QP is infeasible: the elastic operator
     (`hdsc_torch._elastic_op`) gives `solve`'s control and slack, and its backward `solve`'s gradients with
