@@ -309,12 +309,14 @@ class SafetyLayer(nn.Module):
 
     def set_noise_margin(self, noise_margin: NoiseMargin | dict[str, Any] | None) -> None:
         """Switch the noise margin on (a `NoiseMargin` or `{z, dt, form}`), change it, or off (None), e.g. on
-        a layer loaded from a file; checked against the towers as in the constructor."""
+        a layer loaded from a file; checked against the towers as in the constructor. A layer prepared for
+        `solve_traced` must be prepared again (`prepare_traced`): the margin's rows are other programs."""
         margin = NoiseMargin.build(noise_margin)
         if margin is not None:
             for i, tower in enumerate(self.barriers):
                 margin.check_tower(tower, i)
         self.noise_margin = margin
+        self._tables = {}  # `solve_traced` needs `prepare_traced` again: the margin's rows are other programs
 
     # -- the control --------------------------------------------------------------------------------
     def forward(self, x: torch.Tensor, u_ref: torch.Tensor | None = None) -> torch.Tensor:
@@ -334,13 +336,16 @@ class SafetyLayer(nn.Module):
         return self._solve(x, u_ref, out_dtype, traced=False)
 
     def prepare_traced(self, x: torch.Tensor) -> bool:
-        """Get ready for `solve_traced` at the checked states `x` (host-side: the towers' set-up, the fixed
-        active-set tables of both QPs on x's device) and say whether it can run: every tower is derived by
-        the fast engine and the mode is elastic (a strict layer raises, which no compiled program can)."""
+        """Get ready for `solve_traced` at the checked states `x` (host-side: the towers' set-up, with a
+        noise margin the barrier towers' programs of q = ‖∇ψ_{r−1}ᵀΣ‖², the fixed active-set tables of both
+        QPs on x's device) and say whether it can run: every tower is derived by the fast engine and the
+        mode is elastic (a strict layer raises, which no compiled program can)."""
         if self.mode != "elastic" or self.backend != "exact":
             return False
-        towers = [*self.barriers, *([] if self.lyapunov is None else [self.lyapunov])]
-        if not all(t.traceable(x) for t in towers):
+        with_noise = self.noise_margin is not None
+        if not all(t.traceable(x, with_noise=with_noise) for t in self.barriers):
+            return False
+        if self.lyapunov is not None and not self.lyapunov.traceable(x):
             return False
         self._Q_inv = torch.linalg.inv(self.Q).to(x.device)  # Q is a buffer: data, never learned
         if str(x.device) not in self._tables:

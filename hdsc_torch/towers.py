@@ -271,14 +271,16 @@ class _Tower(nn.Module):
         evaluation also carries q = ‖∇ψ_{r−1}ᵀΣ‖² (`TowerEvaluation.noise`, for `hdsc_torch.margin`)."""
         return self._evaluate(x, validate=False, with_noise=with_noise)
 
-    def traceable(self, x: torch.Tensor) -> bool:
+    def traceable(self, x: torch.Tensor, *, with_noise: bool = False) -> bool:
         """Whether `evaluate_traced` can run for this tower: the fast engine has derived it (set up at the
-        checked states `x` if needed, the relative degree checked). Host-side, before a compiled period."""
+        checked states `x` if needed, the relative degree checked), with `with_noise` also its program of
+        q = ‖∇ψ_{r−1}ᵀΣ‖² (a barrier or HOCBF tower under a noise margin). Host-side, before a compiled
+        period."""
         if not hasattr(self._engine, "traceable"):
             return False
         if not self._relative_degree_checked:
             self._evaluate(x.to(self.dtype), validate=False)
-        return bool(self._engine.traceable(x.to(self.dtype)))
+        return bool(self._engine.traceable(x.to(self.dtype), with_noise=with_noise))
 
     def evaluate_traced(self, x: torch.Tensor, *, with_noise: bool = False) -> TowerEvaluation:
         """`evaluate_checked` as plain torch ops with no host synchronisation and no Python branch on data,

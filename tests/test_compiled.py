@@ -64,8 +64,11 @@ def _agree(m: SafetyLearner, ids: torch.Tensor, periods: int, inference: bool) -
         assert err <= TOL, f"gradient of {name}: compiled and eager differ by {err:.2e}"
     if not inference:
         return
-    # without gradients too (an inference program), with the Brownian-bridge estimate
+    # without gradients too (an inference program), with the Brownian-bridge estimate, and deployed with
+    # the noise margin as `train.py fit` exports it (its rows are another generated program, which
+    # `prepare_traced` must generate before the period is traced)
     ids_eval = ids[:4]
+    m.layer.set_noise_margin({"z": 4.0, "dt": m.experiment.dt})
     m.experiment.compile = False
     with torch.no_grad():
         ev = m.experiment.episode_rollout(ids_eval)

@@ -162,13 +162,20 @@ class FastEngine:
             x=x, levels=levels, a=out[L], b=torch.stack(out[L + 1 : L + 1 + m], dim=1), noise=out[L + 1 + m]
         )
 
-    def traceable(self, x: torch.Tensor) -> bool:
+    def traceable(self, x: torch.Tensor, with_noise: bool = False) -> bool:
         """Set up at `x` if needed, and say whether `evaluate_traced` can run: the tower is derived (no
-        fallback). Host-side; call it before tracing or compiling a closed-loop period."""
+        fallback). With `with_noise`, the `rows_noise` program is generated here too: its code generation
+        (symengine) cannot run inside a traced period. Host-side; call it before tracing or compiling a
+        closed-loop period."""
         token = _state_token(self.tower)
         if token != self._token:
             self._setup(x, token)
-        return self._fallback_reason is None
+        if self._fallback_reason is not None:
+            return False
+        if with_noise:
+            assert self._artefact is not None
+            self._artefact.rows_noise  # noqa: B018 (generated on first use)
+        return True
 
     def evaluate_traced(self, x: torch.Tensor, with_noise: bool = False) -> TowerEvaluation:
         """Levels and the top row by the generated code's plain torch ops, with no set-up check and no
