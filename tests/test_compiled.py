@@ -282,6 +282,11 @@ def test_prepare_traced_refuses_what_cannot_be_compiled():
     fresh = SafetyLayer.from_config(layer.config())
     with pytest.raises(ValueError, match="prepare_traced"):
         fresh.solve_traced(x)
+    # a changed noise margin asks for the preparation again (its rows are other programs)
+    layer.set_noise_margin({"z": 2.0, "dt": 0.01})
+    with pytest.raises(ValueError, match="prepare_traced"):
+        layer.solve_traced(x)
+    assert layer.prepare_traced(x)
     strict = SafetyLayer.from_config({**layer.config(), "mode": "strict"})
     assert not strict.prepare_traced(x)
     with pytest.warns(UserWarning, match="cannot be traced"):
