@@ -475,14 +475,17 @@ class SafetyLayer(nn.Module):
         kernels take about 1 ms, for a path that runs in a few periods in a million."""
         lyapunov = rows.c is not None
         operands = (self._elastic_key, feasible, rows.a, rows.b, rows.in_domain, rows.margin)
-        operands += (rows.lyapunov_in_domain, lyapunov_on, target)
+        operands += (rows.lyapunov_in_domain, lyapunov_on)
+        at_target = len(operands)  # where the target (B, m) sits among the operands
+        operands += (target,)
         operands += (rows.c, rows.e) if lyapunov else ()
 
         def resolve(*ops):
             return torch.ops.hdsc_torch.elastic_resolve(*ops, *(() if lyapunov else (None, None)))
 
-        def feasible_everywhere(*ops):
-            return ops[8].new_zeros(ops[8].shape), ops[8].new_zeros(ops[8].shape[0])
+        def feasible_everywhere(*ops):  # zeros shaped as (u (B, m), δ (B,))
+            u0 = ops[at_target]
+            return u0.new_zeros(u0.shape), u0.new_zeros(u0.shape[0])
 
         u_el, delta_el = torch.cond(feasible.all(), feasible_everywhere, resolve, operands)
         return torch.where(feasible[:, None], u, u_el), torch.where(feasible, delta, delta_el)

@@ -298,7 +298,7 @@ def test_a_learner_with_a_margin_gets_finite_gradients_and_the_config_period():
     assert float(res.noise_margin.detach().max()) > 0
 
 
-def test_export_noise_margin_deploys_the_exported_layer_with_it(tmp_path):
+def test_export_noise_margin_deploys_the_exported_layer_with_it(tmp_path, capsys):
     """`--export.noise_margin '{z: 4}'`: the exported file records the margin at the closed loop's dt, the
     fit's metrics say so, and a bad value is refused before training, by name."""
     import json
@@ -320,12 +320,12 @@ def test_export_noise_margin_deploys_the_exported_layer_with_it(tmp_path):
     assert layer.noise_margin == NoiseMargin(z=4.0, dt=0.01)
     report = json.loads((tmp_path / "checkpoints" / "fit_metrics.json").read_text())
     assert report["noise_margin"] == {"z": 4.0, "dt": 0.01, "form": "one_period"}
-    bad = subprocess.run(
-        [*cmd, "--trainer.default_root_dir", str(tmp_path / "bad"), "--export.noise_margin", "{z: -1.0}"],
-        capture_output=True,
-        text=True,
-        cwd=tmp_path,
-    )
-    assert bad.returncode == 2
-    assert "error: export.noise_margin.z must be a finite float ≥ 0, got -1.0" in bad.stderr
+    from hdsc_torch.cli import main  # the bad value in-process (a second `python train.py`: ~7 s of imports)
+
+    capsys.readouterr()
+    bad = "{z: -1.0}"
+    with pytest.raises(SystemExit) as stop:
+        main([*cmd[2:], "--trainer.default_root_dir", str(tmp_path / "bad"), "--export.noise_margin", bad])
+    assert stop.value.code == 2
+    assert "error: export.noise_margin.z must be a finite float ≥ 0, got -1.0" in capsys.readouterr().err
     assert not (tmp_path / "bad" / "checkpoints").exists()

@@ -433,6 +433,18 @@ def fit_command(root, *extra):
     ]
 
 
+def fit_in_process(root, extra, capsys) -> tuple[int, str]:
+    """`fit_command(root, *extra)` run in this process: (exit status, standard error). A separate
+    `python train.py` costs about 7 s of imports (torch, Lightning) before any work."""
+    capsys.readouterr()
+    try:
+        train.main(fit_command(root, *extra)[2:])
+        status = 0
+    except SystemExit as stop:
+        status = int(stop.code or 0)
+    return status, capsys.readouterr().err
+
+
 def test_ddp_two_cpu_processes_end_with_identical_parameters_and_draw_different_noise(tmp_path):
     cmd = fit_command(tmp_path, "--trainer.strategy=ddp", "--trainer.devices=2", "--trainer.accelerator=cpu")
     out = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=ROOT)
@@ -623,12 +635,22 @@ def test_mode_b_trains_a_policy_against_a_frozen_layer(tmp_path):
         (["--model.loss", "{goal: 1.0, goall: 2.0}"], "model.loss has unknown key 'goall'"),
     ],
 )
-def test_bad_input_is_a_clear_error_before_training(tmp_path, args, message):
-    cmd = fit_command(tmp_path, *args)
-    out = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
-    assert out.returncode != 0
-    assert message in out.stderr or re.search(message, out.stderr), out.stderr[-2000:]
+def test_bad_input_is_a_clear_error_before_training(tmp_path, capsys, args, message):
+    """In-process (`train.main`, what `python train.py` runs); the test after it runs one case as a
+    separate `python train.py`, for its exit status."""
+    status, err = fit_in_process(tmp_path, args, capsys)
+    assert status != 0
+    assert message in err or re.search(message, err), err[-2000:]
     assert not (tmp_path / "checkpoints").exists()  # nothing was trained
+
+
+def test_a_bad_option_ends_python_train_py_with_status_2_and_one_line(tmp_path):
+    out = subprocess.run(
+        fit_command(tmp_path, "--model.dt", "fast"), cwd=ROOT, capture_output=True, text=True, timeout=300
+    )
+    assert out.returncode == 2, out.stderr[-2000:]
+    assert "model.dt" in out.stderr and "Traceback" not in out.stderr, out.stderr[-2000:]
+    assert not (tmp_path / "checkpoints").exists()
 
 
 def test_training_keys_are_the_learner_arguments_the_experiment_does_not_take():
@@ -698,19 +720,15 @@ def test_fit_with_a_relative_degree_one_lyapunov_tower_exports_a_layer(tmp_path)
     assert (tmp_path / "checkpoints" / "safety_layer.pt").is_file()
 
 
-def test_an_explicit_checkpoint_keeps_the_config_and_command_line_settings(tmp_path):
+def test_an_explicit_checkpoint_keeps_the_config_and_command_line_settings(tmp_path, capsys):
     """`--ckpt_path <file>` resumes the weights with the settings given now (T, lr), not the checkpoint's
     saved hyperparameters; a checkpoint of another structure (a barrier fewer) is refused by name."""
-    first = subprocess.run(
-        fit_command(tmp_path / "a", "--trainer.max_steps", "3"), cwd=ROOT, capture_output=True, text=True
-    )
-    assert first.returncode == 0, first.stderr[-3000:]
+    status, err = fit_in_process(tmp_path / "a", ["--trainer.max_steps", "3"], capsys)
+    assert status == 0, err[-3000:]
     ckpt = tmp_path / "a" / "checkpoints" / "last.ckpt"
-    cmd = fit_command(
-        tmp_path / "b", "--trainer.max_steps", "6", "--model.T", "0.5", "--model.lr", "0.02", "--ckpt_path"
-    )
-    out = subprocess.run([*cmd, str(ckpt)], cwd=ROOT, capture_output=True, text=True)
-    assert out.returncode == 0, out.stderr[-3000:]
+    extra = ["--trainer.max_steps", "6", "--model.T", "0.5", "--model.lr", "0.02", "--ckpt_path", str(ckpt)]
+    status, err = fit_in_process(tmp_path / "b", extra, capsys)
+    assert status == 0, err[-3000:]
     resumed = torch.load(tmp_path / "b" / "checkpoints" / "last.ckpt", weights_only=False)
     assert resumed["global_step"] == 6
     assert resumed["hyper_parameters"]["T"] == 0.5
@@ -719,14 +737,15 @@ def test_an_explicit_checkpoint_keeps_the_config_and_command_line_settings(tmp_p
     del config["model"]["layer"]["barriers"][2]
     fewer = tmp_path / "fewer.yaml"
     fewer.write_text(yaml.safe_dump(config))
-    cmd = [sys.executable, "train.py", "fit", "--config", str(fewer), "--trainer.default_root_dir"]
-    out = subprocess.run(
-        [*cmd, str(tmp_path / "c"), "--ckpt_path", str(ckpt)], cwd=ROOT, capture_output=True, text=True
-    )
-    assert out.returncode == 2, out.stderr[-3000:]
-    assert "the checkpoint does not fit the configured model" in out.stderr
-    assert "layer.barriers.2" in out.stderr
-    assert "Traceback" not in out.stderr
+    capsys.readouterr()
+    argv = ["fit", "--config", str(fewer), "--trainer.default_root_dir", str(tmp_path / "c")]
+    with pytest.raises(SystemExit) as stop:
+        train.main([*argv, "--ckpt_path", str(ckpt)])
+    err = capsys.readouterr().err
+    assert stop.value.code == 2, err[-3000:]
+    assert "the checkpoint does not fit the configured model" in err
+    assert "layer.barriers.2" in err
+    assert "Traceback" not in err
 
 
 def _scalars(root: Path, tag: str) -> dict[int, float]:
@@ -740,15 +759,15 @@ def _scalars(root: Path, tag: str) -> dict[int, float]:
     return values
 
 
-def test_the_cosine_schedule_sets_both_rates_at_every_step_and_resumes_its_count_and_curves(tmp_path):
+def test_the_cosine_schedule_sets_both_rates_at_every_step_and_resumes_its_count_and_curves(tmp_path, capsys):
     """`lr_schedule: cosine`: the logged rates of the gains and of the policy at step k are
     lr · (f + (1 − f)·½(1 + cos(πk/N))) for N = trainer.max_steps; a fit resumed with a longer
     max_steps continues from the checkpoint's step (the rates are a function of the step count alone)."""
     f, lr, policy_lr = 0.2, 0.1, 0.01
     args = ["--model.lr_schedule", "cosine", "--model.lr_final", str(f), "--model.policy", "{hidden: [4]}"]
     args += ["--model.policy_lr", str(policy_lr), "--trainer.max_steps", "4"]
-    first = subprocess.run(fit_command(tmp_path, *args), cwd=ROOT, capture_output=True, text=True)
-    assert first.returncode == 0, first.stderr[-3000:]
+    status, err = fit_in_process(tmp_path, args, capsys)
+    assert status == 0, err[-3000:]
 
     def expected(k: int, N: int) -> float:
         return f + (1 - f) * 0.5 * (1 + math.cos(math.pi * k / N))
@@ -764,8 +783,8 @@ def test_the_cosine_schedule_sets_both_rates_at_every_step_and_resumes_its_count
         [lr * expected(3, 4), policy_lr * expected(3, 4)], rel=1e-12
     )  # the last step's
     longer = [*args[:-1], "6", "--ckpt_path", "last"]
-    second = subprocess.run(fit_command(tmp_path, *longer), cwd=ROOT, capture_output=True, text=True)
-    assert second.returncode == 0, second.stderr[-3000:]
+    status, err = fit_in_process(tmp_path, longer, capsys)
+    assert status == 0, err[-3000:]
     gains = _scalars(tmp_path, "train/lr_gains")
     assert gains[4] == pytest.approx(lr * expected(4, 6), rel=1e-6)  # not lr · expected(0, 6): not restarted
     assert gains[5] == pytest.approx(lr * expected(5, 6), rel=1e-6)
