@@ -265,12 +265,12 @@ def smoke_run(tmp_path_factory):
 
 
 def test_smoke_fit_writes_checkpoints_layer_and_before_after_metrics(smoke_run):
-    root, seconds = smoke_run
+    root, _ = smoke_run  # its time is not asserted: speed is measured in benchmarks/, not in unit tests
     ckpt = root / "checkpoints"
     assert (ckpt / "last.ckpt").is_file() and (ckpt / "safety_layer.pt").is_file()
     report = json.loads((ckpt / "fit_metrics.json").read_text())
     assert report["before"]["trajectories"] == report["after"]["trajectories"] == 16
-    assert report["gains"] != {} and seconds < 120
+    assert report["gains"] != {}
     assert not list(ckpt.glob(".*tmp"))
     # the learning curves: every step's training rates and every validation's, as TensorBoard has them
     history = report["history"]
