@@ -20,6 +20,8 @@ from hdsc_torch.layer import SafetyLayer
 from hdsc_torch.sim import Backprop, simulate
 from hdsc_torch.training import SafetyLearner
 
+pytestmark = pytest.mark.compiled
+
 ROOT = Path(__file__).resolve().parents[1]
 D = torch.float64
 TOL = 1e-12

@@ -412,6 +412,7 @@ def test_user_system_through_every_command(installed):
         assert (work / "out" / "compare" / name).is_file(), name
 
 
+@pytest.mark.compiled  # the default config compiles its training period (`model.compile: training`)
 def test_packaged_default_config_from_another_directory(installed):
     commands, base = installed
     elsewhere = base / "elsewhere"

@@ -147,6 +147,7 @@ def test_dual_iteration_limit_repaired_by_enumeration():
 @pytest.mark.skipif(
     shutil.which("g++") is None and shutil.which("clang++") is None, reason="torch.compile on CPU needs C++"
 )
+@pytest.mark.compiled
 @pytest.mark.filterwarnings("ignore::DeprecationWarning")  # raised inside torch.compile
 @pytest.mark.parametrize("method", ["enumerate", "dual"])
 def test_compiled_programs_equal_their_functions(method):
@@ -169,6 +170,7 @@ def test_compiled_programs_equal_their_functions(method):
         torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12, msg=f"gradient of {name}")
 
 
+@pytest.mark.compiled
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 @pytest.mark.filterwarnings("ignore::DeprecationWarning")
 @pytest.mark.parametrize("method", ["enumerate", "dual"])
