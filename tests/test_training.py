@@ -650,6 +650,7 @@ def test_a_bad_option_ends_python_train_py_with_status_2_and_one_line(tmp_path):
     )
     assert out.returncode == 2, out.stderr[-2000:]
     assert "model.dt" in out.stderr and "Traceback" not in out.stderr, out.stderr[-2000:]
+    assert [line.startswith("error: ") for line in out.stderr.splitlines()].count(True) == 1, out.stderr
     assert not (tmp_path / "checkpoints").exists()
 
 
