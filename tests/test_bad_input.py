@@ -21,6 +21,7 @@ from typing import Any
 import pytest
 import torch
 import yaml
+from _cli import run_cli
 
 from hdsc_torch import SafetyLayer, load_safety_layer
 from hdsc_torch.cli import main as train_main
@@ -33,13 +34,6 @@ SMOKE = ROOT / "configs" / "smoke.yaml"
 
 def smoke() -> dict[str, Any]:
     return yaml.safe_load(SMOKE.read_text())
-
-
-def run_cli(main: Callable[[list[str]], Any], argv: list[str], capsys) -> tuple[int, str]:
-    with pytest.raises(SystemExit) as exit_info:
-        main(argv)
-    err = capsys.readouterr().err
-    return int(exit_info.value.code), err
 
 
 def assert_named(status: int, err: str, pattern: str, expected_status: int = 2) -> None:

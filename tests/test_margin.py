@@ -320,12 +320,13 @@ def test_export_noise_margin_deploys_the_exported_layer_with_it(tmp_path, capsys
     assert layer.noise_margin == NoiseMargin(z=4.0, dt=0.01)
     report = json.loads((tmp_path / "checkpoints" / "fit_metrics.json").read_text())
     assert report["noise_margin"] == {"z": 4.0, "dt": 0.01, "form": "one_period"}
-    from hdsc_torch.cli import main  # the bad value in-process (a second `python train.py`: ~7 s of imports)
+    from _cli import run_cli  # the bad value in this process
 
-    capsys.readouterr()
-    bad = "{z: -1.0}"
-    with pytest.raises(SystemExit) as stop:
-        main([*cmd[2:], "--trainer.default_root_dir", str(tmp_path / "bad"), "--export.noise_margin", bad])
-    assert stop.value.code == 2
-    assert "error: export.noise_margin.z must be a finite float ≥ 0, got -1.0" in capsys.readouterr().err
+    from hdsc_torch.cli import main
+
+    bad = [*cmd[2:], "--trainer.default_root_dir", str(tmp_path / "bad")]
+    bad += ["--export.noise_margin", "{z: -1.0}"]
+    status, err = run_cli(main, bad, capsys)
+    assert status == 2, err
+    assert "error: export.noise_margin.z must be a finite float ≥ 0, got -1.0" in err
     assert not (tmp_path / "bad" / "checkpoints").exists()

@@ -17,6 +17,7 @@ import pytest
 import pytorch_lightning as pl
 import torch
 import yaml
+from _cli import run_cli
 from systems_for_tests import CHAIN_LAYER
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
@@ -434,15 +435,8 @@ def fit_command(root, *extra):
 
 
 def fit_in_process(root, extra, capsys) -> tuple[int, str]:
-    """`fit_command(root, *extra)` run in this process: (exit status, standard error). A separate
-    `python train.py` costs about 7 s of imports (torch, Lightning) before any work."""
-    capsys.readouterr()
-    try:
-        train.main(fit_command(root, *extra)[2:])
-        status = 0
-    except SystemExit as stop:
-        status = int(stop.code or 0)
-    return status, capsys.readouterr().err
+    """`fit_command(root, *extra)` run in this process (`tests/_cli.py`): (exit status, standard error)."""
+    return run_cli(train.main, fit_command(root, *extra)[2:], capsys)
 
 
 def test_ddp_two_cpu_processes_end_with_identical_parameters_and_draw_different_noise(tmp_path):
@@ -738,12 +732,9 @@ def test_an_explicit_checkpoint_keeps_the_config_and_command_line_settings(tmp_p
     del config["model"]["layer"]["barriers"][2]
     fewer = tmp_path / "fewer.yaml"
     fewer.write_text(yaml.safe_dump(config))
-    capsys.readouterr()
     argv = ["fit", "--config", str(fewer), "--trainer.default_root_dir", str(tmp_path / "c")]
-    with pytest.raises(SystemExit) as stop:
-        train.main([*argv, "--ckpt_path", str(ckpt)])
-    err = capsys.readouterr().err
-    assert stop.value.code == 2, err[-3000:]
+    status, err = run_cli(train.main, [*argv, "--ckpt_path", str(ckpt)], capsys)
+    assert status == 2, err[-3000:]
     assert "the checkpoint does not fit the configured model" in err
     assert "layer.barriers.2" in err
     assert "Traceback" not in err
