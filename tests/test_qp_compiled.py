@@ -144,6 +144,37 @@ def test_dual_iteration_limit_repaired_by_enumeration():
     assert rel_err(sol.z, z_ref).max() <= 1e-8
 
 
+def test_the_dual_methods_compacted_tail_changes_no_answer(monkeypatch):
+    """The dual loop's last iterations run on the gathered running samples (`_TAIL_FRACTION`): the same
+    active sets, z and multipliers, bit for bit, as one loop over the whole batch, and the tail ran."""
+    from hdsc_torch.qp import _compiled
+
+    Q, q, G, h = safety_qp(512, 5, m=3, seed=23)
+    entering = []  # the running samples of each loop as it starts
+
+    def counted(cond, body, carry):
+        entering.append((int((carry[5] == 0).sum()), carry[5].shape[0]))
+        return while_loop(cond, body, carry)
+
+    while_loop = _compiled.while_loop
+    monkeypatch.setattr(_compiled, "while_loop", counted)
+    tail = programs(Q, q, G, h, method="dual")
+    assert len(entering) == 2 and entering[1][1] == 512 // _compiled._TAIL_FRACTION
+    assert 0 < entering[1][0] <= entering[1][1]  # some samples were still running when the tail took over
+    monkeypatch.setattr(_compiled, "_TAIL_MIN_BATCH", 10**9)
+    entering.clear()
+    one = programs(Q, q, G, h, method="dual")
+    assert len(entering) == 1
+    assert sol_equal(tail, one)
+
+
+def sol_equal(a, b) -> bool:
+    return all(
+        torch.equal(getattr(a, name), getattr(b, name))
+        for name in ("z", "multipliers", "active", "feasible", "optimal")
+    )
+
+
 @pytest.mark.skipif(
     shutil.which("g++") is None and shutil.which("clang++") is None, reason="torch.compile on CPU needs C++"
 )

@@ -221,6 +221,16 @@ def _verify_t(rs: _RowSpaceT, slot: Tensor, rtol: float) -> tuple[Tensor, Tensor
     return pfeas, pfeas & dfeas
 
 
+#: the dual method's compacted tail: once at most B // `_TAIL_FRACTION` samples still run, they are gathered
+#: into a batch of that size and finish there. At n = 4, 12 rows, batch 1,024 (the sweep's instances) the
+#: running samples fall 1,024 → 659 → 316 → 208 → 111 → 45 → 16 → 5 → 2 → 0 over the 9 iterations, and every
+#: iteration of the whole batch costs the same: the last five run on 128 samples instead
+#: (docs/devnotes/closed_loop.md §21).
+_TAIL_FRACTION = 8
+#: batches below this many samples run one loop (a tail of a few samples saves nothing)
+_TAIL_MIN_BATCH = 64
+
+
 def _dual_slots(
     rs: _RowSpaceT, support: Tensor, slots: int, rtol: float, max_iter: int, start: Tensor, lam0: Tensor
 ) -> tuple[Tensor, Tensor]:
@@ -242,6 +252,11 @@ def _dual_slots(
     the loop, which runs as long as its slowest sample, is shorter: at n = 4, 12 rows, batch 1,024 (the
     sweep's instances) 9 iterations instead of 12, and 45 samples unfinished after 5 instead of 321.
 
+    Each sample's steps depend on its own data only, so the loop runs in two stages of fixed shapes: the
+    whole batch while more than `B // _TAIL_FRACTION` samples run, then those samples (and finished ones
+    to fill the tail's size, whose state a step leaves as it is), gathered, until none runs. Both stages
+    share the iteration count `max_iter`.
+
     `support (k, n)`: 1 where a row has a non-zero column in some sample. Returns `(slot (s, B) long,
     status (B,) int8)`: 1 optimal, 2 infeasible (certified), 3 numerical failure or iteration limit."""
     M, r = rs.M, rs.r
@@ -249,14 +264,62 @@ def _dual_slots(
     dev, dt = r.device, r.dtype
     s = slots
     tau0 = rtol * (rs.z0n.unsqueeze(0) + rs.habs)
-    blocked = rs.zero_row
+    w = start.shape[0]
+    slot0 = torch.cat([start, torch.full((s - w, B), k, dtype=torch.int64, device=dev)], 0)
+    real0 = (start < k).to(dt)
+    lam_start = M.new_zeros(k + 1, B).scatter_add(0, start, lam0.clamp_min(0.0) * real0)[:k]
+    A0 = M.new_zeros(k + 1, B).scatter_add(0, start, real0)[:k] > 0
+    maa0 = _slot_matrix(M.reshape(k * k, B), slot0, k)
+    state = (
+        torch.zeros((), dtype=torch.int64, device=dev),
+        A0,
+        lam_start,
+        r - (M * lam_start.unsqueeze(0)).sum(1),
+        torch.full((B,), -1, dtype=torch.int64, device=dev),
+        torch.zeros(B, dtype=torch.int8, device=dev),
+        slot0,
+        torch.stack([torch.stack(row, 0) for row in maa0], 0),
+    )
+    tail = B // _TAIL_FRACTION if B >= _TAIL_MIN_BATCH else 0
+    cond, body = _dual_step(M, tau0, rs.zero_row, support, s, max_iter, more_than=tail)
+    state = while_loop(cond, body, state)
+    if tail:
+        # the running samples first (a stable order: finished samples fill the rest of the tail)
+        sub = torch.argsort((state[5] != 0).to(torch.int8), stable=True)[:tail]
+        cond_t, body_t = _dual_step(
+            M.index_select(2, sub),
+            tau0.index_select(1, sub),
+            rs.zero_row.index_select(1, sub),
+            support,
+            s,
+            max_iter,
+            more_than=0,
+        )
+        it, *per_sample = state  # the batch is the last dimension of every per-sample carry
+        sub_state = (it, *(t.index_select(t.dim() - 1, sub) for t in per_sample))
+        out = while_loop(cond_t, body_t, sub_state)
+        slot = state[6].index_copy(1, sub, out[6])
+        status = state[5].index_copy(0, sub, out[5])
+    else:
+        slot, status = state[6], state[5]
+    return slot, torch.where(status == 0, 3, status).to(torch.int8)
+
+
+def _dual_step(
+    M: Tensor, tau0: Tensor, blocked: Tensor, support: Tensor, s: int, max_iter: int, more_than: int
+):
+    """`while_loop`'s `(cond, body)` of `_dual_slots` on the samples of `M (k, k, B)`, `tau0 (k, B)` and
+    `blocked (k, B)` (the rows that are zero in a sample): the loop goes on while fewer than `max_iter`
+    steps were taken and more than `more_than` samples still run."""
+    k, B = M.shape[1], M.shape[2]
+    dev, dt = M.device, M.dtype
     inf = torch.tensor(math.inf, dtype=dt, device=dev)
     ar_s = torch.arange(s, device=dev).unsqueeze(-1)
     ar_k = torch.arange(k, device=dev).unsqueeze(-1)
     eye_s = torch.eye(s, dtype=dt, device=dev).unsqueeze(-1)
 
     def cond(it, A, lam, slack, p, status, slot, MAA):
-        return (it < max_iter) & (status == 0).any()
+        return (it < max_iter) & ((status == 0).sum() > more_than)
 
     def body(it, A, lam, slack, p, status, slot, MAA):
         run = status == 0
@@ -316,25 +379,7 @@ def _dual_slots(
         status = torch.where(run, new.to(torch.int8), status)
         return it + 1, A, lam, slack, p, status, slot, MAA
 
-    w = start.shape[0]
-    slot0 = torch.cat([start, torch.full((s - w, B), k, dtype=torch.int64, device=dev)], 0)
-    real0 = (start < k).to(dt)
-    lam_start = M.new_zeros(k + 1, B).scatter_add(0, start, lam0.clamp_min(0.0) * real0)[:k]
-    A0 = M.new_zeros(k + 1, B).scatter_add(0, start, real0)[:k] > 0
-    maa0 = _slot_matrix(M.reshape(k * k, B), slot0, k)
-    init = (
-        torch.zeros((), dtype=torch.int64, device=dev),
-        A0,
-        lam_start,
-        r - (M * lam_start.unsqueeze(0)).sum(1),
-        torch.full((B,), -1, dtype=torch.int64, device=dev),
-        torch.zeros(B, dtype=torch.int8, device=dev),
-        slot0,
-        torch.stack([torch.stack(row, 0) for row in maa0], 0),
-    )
-    out = while_loop(cond, body, init)
-    status, slot = out[5], out[6]
-    return slot, torch.where(status == 0, 3, status).to(torch.int8)
+    return cond, body
 
 
 def _select_program(
