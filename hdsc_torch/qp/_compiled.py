@@ -229,6 +229,10 @@ def _verify_t(rs: _RowSpaceT, slot: Tensor, rtol: float) -> tuple[Tensor, Tensor
 _TAIL_FRACTION = 8
 #: batches below this many samples run one loop (a tail of a few samples saves nothing)
 _TAIL_MIN_BATCH = 64
+#: the dual method starts from the best dual-feasible set of at most this many rows (an enumeration of those
+#: sets); at n = 4, 12 rows, batch 1,024, forward + backward, 2 threads, interleaved: 15.44 ms from one row,
+#: 15.81 from two, 34.55 from three (the 3-slot enumeration of 266 sets costs more than the steps it saves)
+_DUAL_START_ROWS = 2
 
 
 def _dual_slots(
@@ -510,8 +514,8 @@ def solve_compiled(
                 sets = None
         dual = sets is None
         if dual:  # the dual method's start: the best set of at most two rows
-            sets = _candidate_list(k, n, support, pairs, 2)
-        tb = _table(sets, k, min(2, slots) if dual else slots, dev)
+            sets = _candidate_list(k, n, support, pairs, _DUAL_START_ROWS)
+        tb = _table(sets, k, min(_DUAL_START_ROWS, slots) if dual else slots, dev)
         sup = (G != 0).any(0).to(torch.float64)
         iters = max_iter if max_iter is not None else 10 * (k + n) + 20
         select = _program("select_dual" if dual else "select", eager)
