@@ -16,7 +16,9 @@ makes one program of it per batch shape and row structure:
   `M̂_AA` (identity rows in free slots), solved by the unrolled LDLᵀ (`_exact.ldl_solve_pivots`); every
   sample still running takes one step per iteration, inside `torch.while_loop` (the loop body is compiled
   once; the loop ends when no sample runs, or after `max_iter` steps), from the best dual-feasible set
-  of at most two rows (a 2-slot enumeration) rather than from `λ = 0`, which shortens the loop.
+  of at most two rows (a 2-slot enumeration) rather than from `λ = 0`, which shortens the loop; once at
+  most an eighth of the batch still runs, those samples are gathered and finish in a second loop of that
+  size (each sample's steps depend on its own data only, so the answer is the same).
 
 Both then verify the chosen set (its multipliers solved again; primal and dual feasibility with the
 tolerances of `_rowspace`). Samples that do not verify (in the enumeration: the infeasible ones, and rare
