@@ -296,8 +296,8 @@ def real_qp_table(car: SafetyLearner) -> None:
     def qpth_backend(Q, q, G, h):
         return qp.solve(Q, q, G, h, backend="qpth").z
 
-    def qpth_default(Q, q, G, h):
-        return QPFunction()(Q, q, G, h, e, e)
+    def qpth_default(Q, q, G, h):  # verbose=-1 only silences its printed warnings; the rest are defaults
+        return QPFunction(verbose=-1)(Q, q, G, h, e, e)
 
     refs = [quadprog_reference(*inp) for inp in inputs]
     ref = [r[0] for r in refs]
@@ -326,7 +326,7 @@ def real_qp_table(car: SafetyLearner) -> None:
         ("exact (eager)", exact),
         (f"exact, fixed candidate list, compiled ({compile_s:.0f} s to compile)", fixed_compiled),
         (f"exact, `solve(compile=True)` ({solve_s:.0f} s to compile)", exact_compiled),
-        ("qpth (QPFunction(), defaults)", qpth_default),
+        ("qpth (QPFunction(), defaults; its warnings silenced)", qpth_default),
         ("qpth backend", qpth_backend),
     ):
         f = time_qp(fn, inputs, 3, False)
