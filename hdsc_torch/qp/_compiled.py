@@ -260,8 +260,8 @@ def _dual_slots(
 
     Each sample's steps depend on its own data only, so the loop runs in two stages of fixed shapes: the
     whole batch while more than `B // _TAIL_FRACTION` samples run, then those samples (and finished ones
-    to fill the tail's size, whose state a step leaves as it is), gathered, until none runs. Both stages
-    share the iteration count `max_iter`.
+    to fill the tail's size, whose slots and status a step leaves as they are), gathered, until none runs.
+    Both stages share the iteration count `max_iter`.
 
     `support (k, n)`: 1 where a row has a non-zero column in some sample. Returns `(slot (s, B) long,
     status (B,) int8)`: 1 optimal, 2 infeasible (certified), 3 numerical failure or iteration limit."""
