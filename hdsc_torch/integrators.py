@@ -110,8 +110,11 @@ class Integrator:
         dW = dW.to(x.dtype)
         for j in range(self.substeps):
             f, G, S = system.dynamics(x)
-            diffusion = torch.einsum("bnw,bw->bn", S, dW[:, j])
-            k1 = f + torch.einsum("bnm,bm->bn", G, u)
+            # batched matrix-vector products as `bmm`: the kernel `einsum` dispatches to, bit for bit, without
+            # its 10–20 µs of parsing and views per call (20 calls per RK4 period; measured 2026-12-24:
+            # 16.7 against 6.0 µs at B = 32, 39.6 against 20.0 µs at B = 256)
+            diffusion = torch.bmm(S, dW[:, j].unsqueeze(-1)).squeeze(-1)
+            k1 = f + torch.bmm(G, u.unsqueeze(-1)).squeeze(-1)
             if self.method == "euler":
                 x = x + h * k1 + diffusion
                 continue
@@ -124,4 +127,4 @@ class Integrator:
 
 def _drift(system: ControlAffineSDE, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
     """F(x) = f(x) + G(x) u (B, n)."""
-    return system.f(x) + torch.einsum("bnm,bm->bn", system.G(x), u)
+    return system.f(x) + torch.bmm(system.G(x), u.unsqueeze(-1)).squeeze(-1)

@@ -400,7 +400,7 @@ class SafetyLayer(nn.Module):
             u = u.index_put((idx,), u_el)
             delta = delta.index_put((idx,), delta_el)
         u_out, u64, ok = self._final_check(rows, u, out_dtype)
-        violation = torch.relu(-(rows.a + torch.einsum("bkm,bm->bk", rows.b, u64)))
+        violation = torch.relu(-(rows.a + torch.bmm(rows.b, u64.unsqueeze(-1)).squeeze(-1)))
         violation = torch.where(rows.in_domain, violation, torch.zeros_like(violation))
         return SafetyResult(
             u=u_out,

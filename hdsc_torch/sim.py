@@ -477,4 +477,4 @@ def _diffusion_of(h: Callable, system: ControlAffineSDE, x: torch.Tensor) -> tor
     batch 256: 1.34 ms of the evaluation's 3.1 ms per period, measured 2026-12-24)."""
     xd = x.detach()
     g = torch.func.grad(lambda z: h(z).sum())(xd)
-    return (torch.einsum("bn,bnw->bw", g, system.diffusion(xd)) ** 2).sum(dim=1)
+    return (torch.bmm(g.unsqueeze(1), system.diffusion(xd)).squeeze(1) ** 2).sum(dim=1)
