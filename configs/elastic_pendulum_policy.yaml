@@ -3,15 +3,16 @@
 # the layer, from the hand-set gains of the comparison (γ = α = υ = β = 1, d = 1, `lyapunov_fallback:
 # reference`: off the Lyapunov domain the QP stays closest to the policy's torque). Trained on a 10 s horizon
 # (the held-out metrics fit prints are at 10 s; the comparison suite measures the layer at the paper's 60 s):
-# 30 Adam steps of 64 episodes, both rates on a cosine schedule to 10 %, the goal and rate terms as means
-# over the last 2 s (`goal_window`: stay at the goal, not pass through it at T), validation on 256
-# held-out episodes every 5 steps.
-# `python train.py fit --config configs/elastic_pendulum_policy.yaml` (about 30 minutes on one core of a
-# 2-core CPU; validation goal rates 53.5, 94.9, 88.3, 97.3, 100, 100 % at steps 5 … 30, no fall after the
-# best; it exports step 30: 998/1000 held-out goals at 10 s, docs/devnotes/closed_loop.md §13).
+# 60 Adam steps of 64 episodes on the compiled period, both rates on a cosine schedule to 10 %, the goal and
+# rate terms as means over the last 2 s (`goal_window`: stay at the goal, not pass through it at T),
+# validation on 256 held-out episodes every 5 steps.
+# `python train.py fit --config configs/elastic_pendulum_policy.yaml`: 15 minutes on one thread beside
+# another fit, its first minutes compiling (the 30 eager steps before took 34 minutes); it exported step 30,
+# its best validation: 998/1000 held-out goals at 10 s and 435/1000 at the goal at T (the 30 eager steps:
+# 998 and 136; docs/devnotes/closed_loop.md §22).
 seed_everything: 0
 trainer:
-  max_steps: 30
+  max_steps: 60
   val_check_interval: 5
   check_val_every_n_epoch: null
   num_sanity_val_steps: 0
@@ -56,6 +57,7 @@ model:
   dt: 0.01
   state_grad_clip: 0.8  # ‖∂ℓ_b/∂x_k‖ ≤ c per trajectory, any batch size (hdsc_torch.sim.Backprop)
   checkpoint_every: 500
+  compile: true  # each period one compiled program (hdsc_torch.sim), its validation and held-out tables too
 data:
   batch_size: 64
   train_episodes: 640
