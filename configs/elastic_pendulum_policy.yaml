@@ -4,12 +4,14 @@
 # reference`: off the Lyapunov domain the QP stays closest to the policy's torque). Trained on a 10 s horizon
 # (the held-out metrics fit prints are at 10 s; the comparison suite measures the layer at the paper's 60 s):
 # 60 Adam steps of 64 episodes on the compiled period, both rates on a cosine schedule to 10 %, the goal and
-# rate terms as means over the last 2 s (`goal_window`: stay at the goal, not pass through it at T),
-# validation on 256 held-out episodes every 5 steps.
-# `python train.py fit --config configs/elastic_pendulum_policy.yaml`: 15 minutes on one thread beside
-# another fit, its first minutes compiling (the 30 eager steps before took 34 minutes); it exported step 30,
-# its best validation: 998/1000 held-out goals at 10 s and 435/1000 at the goal at T (the 30 eager steps:
-# 998 and 136; docs/devnotes/closed_loop.md §22).
+# rate terms as means over the last 2 s (`goal_window`: stay at the goal, not pass through it at T), the
+# effort term at 0.2 (20 times its default), validation on 256 held-out episodes every 5 steps.
+# With the default effort weight the policy learned to hold the links by chattering its motors (|u| ≈ 21–32 of
+# the box's 50 N·m, ∫‖u‖² = 8.5e4 over 60 s) and drifted off the goal after its 10 s; at 0.2 it holds them
+# with |u| ≈ 0.5 N·m and stays (docs/devnotes/closed_loop.md §23).
+# `python train.py fit --config configs/elastic_pendulum_policy.yaml`: 10.5 minutes on one thread beside
+# another fit, the period's programs read back from inductor's cache; it exported step 55, its best
+# validation: 1000/1000 held-out goals at 10 s, 1000/1000 at the goal at T, final distance 0.008.
 seed_everything: 0
 trainer:
   max_steps: 60
@@ -52,7 +54,7 @@ model:
   policy_lr: 0.003
   lr_schedule: cosine
   lr_final: 0.1
-  loss: {rate: 1.0}
+  loss: {rate: 1.0, effort: 0.2}  # effort 20× its default: a policy that holds the goal without chattering
   goal_window: 2.0  # goal and rate as means over the last 2 s of the horizon
   dt: 0.01
   state_grad_clip: 0.8  # ‖∂ℓ_b/∂x_k‖ ≤ c per trajectory, any batch size (hdsc_torch.sim.Backprop)
