@@ -9,8 +9,9 @@
 # With the default effort weight the policy learned to hold the links by chattering its motors (|u| ≈ 21–32 of
 # the box's 50 N·m, ∫‖u‖² = 8.5e4 over 60 s) and drifted off the goal after its 10 s; at 0.2 it holds them
 # with |u| ≈ 0.5 N·m and stays (docs/devnotes/closed_loop.md §23).
-# `python train.py fit --config configs/elastic_pendulum_policy.yaml`: 10.5 minutes on one thread beside
-# another fit, the period's programs read back from inductor's cache; it exported step 55, its best
+# `python train.py fit --config configs/elastic_pendulum_policy.yaml`: 14 minutes on 2 cores with inductor's
+# cache empty (compilation included; 10.5 minutes on one thread beside another fit with the period's
+# programs read back from the cache, the same weights bit for bit); it exported step 55, its best
 # validation: 1000/1000 held-out goals at 10 s, 1000/1000 at the goal at T, final distance 0.008.
 seed_everything: 0
 trainer:
