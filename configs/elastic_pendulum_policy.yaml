@@ -6,9 +6,9 @@
 # 60 Adam steps of 64 episodes on the compiled period, both rates on a cosine schedule to 10 %, the goal and
 # rate terms as means over the last 2 s (`goal_window`: stay at the goal, not pass through it at T), the
 # effort term at 0.2 (20 times its default), validation on 256 held-out episodes every 5 steps.
-# With the default effort weight the policy learned to hold the links by chattering its motors (|u| ≈ 21–32 of
-# the box's 50 N·m, ∫‖u‖² = 8.5e4 over 60 s) and drifted off the goal after its 10 s; at 0.2 it holds them
-# with |u| ≈ 0.5 N·m and stays (docs/devnotes/closed_loop.md §23).
+# With the default effort weight the policy learned to hold the links by chattering its motors (|u| ≈
+# 21–32 of the box's 50 N·m, ∫‖u‖² = 8.5e4 over 60 s) and drifted off the goal after its 10 s; at 0.2 it
+# holds them with |u| ≈ 0.5 N·m and stays (docs/devnotes/closed_loop.md §23).
 # `python train.py fit --config configs/elastic_pendulum_policy.yaml`: 14 minutes on 2 cores with inductor's
 # cache empty (compilation included; 10.5 minutes on one thread beside another fit with the period's
 # programs read back from the cache, the same weights bit for bit); it exported step 55, its best

@@ -31,11 +31,12 @@ default (weight 0) and asks, where weighted, for arriving at rest rather than pa
 taken at the final state only: its time integral would be the length of the path, and penalise the
 swing itself (with it, the pendulum's policy learned to stop short of the goal).
 
-`effort` at its default weight prices a control at the edge of the box at 0.01 per period, next to goal
-terms of order 0.1: a policy network (mode b) can then buy a slightly better goal term with a control
-that chatters. The pendulum's policy learned to hold its links still by driving its motors back and
-forth with two fifths to two thirds of the box, and drifted off the goal after its training horizon;
-`configs/elastic_pendulum_policy.yaml` sets the weight to 0.2 (docs/devnotes/closed_loop.md §23).
+`effort` at its default weight prices a control at the edge of the box (in one component) at 0.01 per
+period, next to goal terms of order 0.1: a policy network (mode b) can then buy a slightly better goal
+term with a control that chatters. The pendulum's policy learned to hold its links still by driving its
+motors back and forth with two fifths to two thirds of the box, and drifted off the goal after its
+training horizon; `configs/elastic_pendulum_policy.yaml` sets the weight to 0.2
+(docs/devnotes/closed_loop.md §23).
 
 `goal_window` w > 0 takes `goal` and `rate` as means over the states x_k at t_k ∈ [T − w, T] (the last
 round(w/dt) periods and x_S) instead of at x_S alone: they then ask the closed loop to *stay* at the goal
