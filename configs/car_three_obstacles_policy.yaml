@@ -1,13 +1,18 @@
 # Mode (b) on the paper's three-obstacle car: a policy network π_θ(x) (tanh MLP 64-64, scaled into the
 # box) gives u_ref and is trained jointly with every gain of the layer, from the same deliberately poor
-# d = 0 as configs/car_three_obstacles.yaml (mode a, u_ref = 0). The layer filters the policy: a hard row
-# is never relaxed for it. `python train.py fit --config configs/car_three_obstacles_policy.yaml`
-# (about 6 minutes on 2 CPU cores). 40 steps at the gentler rates lr 0.05 and policy_lr 0.001: with 0.1 and
-# 0.003 for 30 steps the joint training reached the goal in every training batch from step 6 to 17 and then
-# collapsed into a detour (97/1000 held-out goals at step 30; docs/results.md).
+# d = 0 as configs/car_three_obstacles_paper.yaml (the paper's CLF, u_ref = 0). The layer filters the
+# policy: a hard row is never relaxed for it. The pendulum's recipe on the compiled period (training steps
+# only, `compile: training`): 80 Adam steps of 64 episodes, both rates on a cosine schedule to 10 %, the
+# goal term as a mean over the last 1 s (`goal_window`) at 10 times its default weight, validation on 256
+# held-out episodes every 10 steps. At the goal's default weight the time integral of the distance (arrive
+# early) outweighed staying: the policy drove through the goal or circled it (963/1000 at the goal at 8 s
+# with the eager 40-step recipe before this one, 878/1000 with this recipe at weight 1; docs/devnotes/
+# closed_loop.md §24). `python train.py fit --config configs/car_three_obstacles_policy.yaml`: 5 minutes on
+# 2 cores with inductor's cache empty (the first step, compiling, about 1 minute); it exports step 30:
+# 1000/1000 held-out goals, 1000/1000 at the goal at T, no infeasible or recovery period.
 seed_everything: 0
 trainer:
-  max_steps: 40
+  max_steps: 80
   val_check_interval: 10
   check_val_every_n_epoch: null
   num_sanity_val_steps: 0
@@ -49,11 +54,16 @@ model:
   dt: 0.01
   lr: 0.05
   policy: {hidden: [64, 64]}
-  policy_lr: 0.001
+  policy_lr: 0.003
+  lr_schedule: cosine
+  lr_final: 0.1
+  loss: {goal: 10.0}  # 10× its default: stay at the goal, not only arrive early (goal_integral)
+  goal_window: 1.0  # the goal term as a mean over the last 1 s of the horizon
   state_grad_clip: 3.2  # ‖∂ℓ_b/∂x_k‖ ≤ c per trajectory, any batch size (hdsc_torch.sim.Backprop)
-  checkpoint_every: null  # the whole 8 s graph: about 1 GB at batch 32, and 3× faster than checkpointing
+  checkpoint_every: null  # the whole 8 s graph (the fit peaks at 1.1 GB resident)
+  compile: training  # the training steps' periods compiled (hdsc_torch.sim); validation and the held-out tables eager
 data:
-  batch_size: 32
-  train_episodes: 960
-  val_episodes: 64
+  batch_size: 64
+  train_episodes: 1280
+  val_episodes: 256
   test_episodes: 1000
