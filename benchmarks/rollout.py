@@ -20,7 +20,8 @@
    (`Integrator.step`) and the rest (target, masks, bookkeeping), car, batch 256, without gradients.
 3. **The QP on real closed-loop states**: the QPs the three-obstacle car's layer posed during a rollout
    (batch 1024, 8 rows, 3 variables), solved again by the exact backend (eager), by the fixed-candidate-list
-   solver of the compiled period (`solve_fixed`, through `torch.compile`), by `qp.solve(compile=True)` (the
+   solver of the compiled period (`solve_fixed`, through `torch.compile`; next to it the same list with every
+   set padded to s slots, the enumeration before its size groups), by `qp.solve(compile=True)` (the
    public compiled solve, `hdsc_torch.qp._compiled`) and by qpth (its default
    settings, `QPFunction()`, and the package's qpth backend), forward and forward + backward, and the
    accuracy of each against quadprog.
@@ -31,6 +32,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import resource
 import statistics
 import subprocess
@@ -213,12 +215,13 @@ def main() -> None:
         torch.set_num_threads(args.threads)
     print(f"torch {torch.__version__}, float64, {args.device}, {torch.get_num_threads()} threads\n")
     car, pend = learner("car_three_obstacles", args.device), learner("elastic_pendulum", args.device)
-    print("## The period, eager against compiled (ms per control period)\n")
-    print(
-        "| system | batch | gradients | eager | compiled | eager / compiled | compile (s) "
-        "| inductor's cache |\n"
-        "|---|---|---|---|---|---|---|---|"
-    )
+    if not args.no_period:
+        print("## The period, eager against compiled (ms per control period)\n")
+        print(
+            "| system | batch | gradients | eager | compiled | eager / compiled | compile (s) "
+            "| inductor's cache |\n"
+            "|---|---|---|---|---|---|---|---|"
+        )
     cases = [("car, 3 obstacles", car, b, args.periods) for b in args.batches]
     cases.append(("pendulum", pend, 32, max(10, args.periods // 2)))
     if args.arm:
@@ -280,15 +283,22 @@ def real_qp_table(car: SafetyLearner) -> None:
     def exact(Q, q, G, h):
         return qp.solve(Q, q, G, h, backend="exact").z
 
-    def fixed(Q, q, G, h):
-        Q = Q.expand(q.shape[0], -1, -1)
-        Q_inv = torch.diag_embed(1.0 / torch.diagonal(Q, dim1=-2, dim2=-1))
-        return qp_exact.solve_fixed(qp_common.Problem(Q, q, G, h), table, Q_inv).z
+    def fixed_on(tb):
+        def fixed(Q, q, G, h):
+            Q = Q.expand(q.shape[0], -1, -1)
+            Q_inv = torch.diag_embed(1.0 / torch.diagonal(Q, dim1=-2, dim2=-1))
+            return qp_exact.solve_fixed(qp_common.Problem(Q, q, G, h), tb, Q_inv).z
+
+        return fixed
 
     # compiled as the period compiles it (`hdsc_torch.sim`: the C++ wrapper on CPU), since that is where
-    # the closed loop runs this solver
+    # the closed loop runs this solver; next to it the same list with every set padded to s slots (the
+    # enumeration before its size groups, `_exact.enumerate_dual_kernel_t`: the same answer, bit for bit)
     options = dict(sim._CPU_OPTIONS) if inputs[0][1].device.type == "cpu" else None
-    fixed_compiled = torch.compile(fixed, dynamic=False, options=options)
+    fixed_compiled = torch.compile(fixed_on(table), dynamic=False, options=options)
+    padded_compiled = torch.compile(
+        fixed_on(dataclasses.replace(table, counts=())), dynamic=False, options=options
+    )
 
     def exact_compiled(Q, q, G, h):
         return qp.solve(Q, q, G, h, backend="exact", compile=True).z
@@ -319,12 +329,17 @@ def real_qp_table(car: SafetyLearner) -> None:
     time_qp(fixed_compiled, inputs[:1], 1, False)
     compile_s = time.perf_counter() - t0
     t0 = time.perf_counter()
+    time_qp(padded_compiled, inputs[:1], 1, True)
+    time_qp(padded_compiled, inputs[:1], 1, False)
+    padded_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
     time_qp(exact_compiled, inputs[:1], 1, True)
     time_qp(exact_compiled, inputs[:1], 1, False)
     solve_s = time.perf_counter() - t0
     for label, fn in (
         ("exact (eager)", exact),
         (f"exact, fixed candidate list, compiled ({compile_s:.0f} s to compile)", fixed_compiled),
+        (f"the same, every set padded to s slots ({padded_s:.0f} s to compile)", padded_compiled),
         (f"exact, `solve(compile=True)` ({solve_s:.0f} s to compile)", exact_compiled),
         ("qpth (QPFunction(), defaults; its warnings silenced)", qpth_default),
         ("qpth backend", qpth_backend),
@@ -337,7 +352,7 @@ def real_qp_table(car: SafetyLearner) -> None:
                 for inp, r, f in zip(inputs, ref, feasible, strict=True)
             )
         rows.append((label, f, fb, err))
-    qpth_fb = rows[3][2]
+    qpth_fb = rows[4][2]
     for label, f, fb, err in rows:
         print(f"| {label} | {1e3 * f:.2f} | {1e3 * fb:.2f} | {qpth_fb / fb:.1f} | {err:.1e} |")
 

@@ -436,6 +436,42 @@ def test_auto_enumerates_the_safety_qp():
         assert count_candidate_sets(G) <= ENUMERATION_MAX_SETS
 
 
+def _padded_and_grouped(Q, q, G, h):
+    """The enumeration kernel's (chosen set, λ̂) with every set at s slots and by size groups."""
+    from hdsc_torch.qp import _exact
+    from hdsc_torch.qp._common import validate
+    from hdsc_torch.qp._rowspace import row_space
+
+    p = validate(Q, q, G, h)
+    rs = row_space(p)
+    k, n = p.G.shape[1:]
+    tb = _exact._table(_exact._candidate_list(k, n, *_exact._structure(p.G)), k, min(n, k), q.device)
+    assert sum(tb.counts) == tb.rows.shape[0] and len(tb.counts) == min(n, k) + 1
+    args = (rs.M, rs.r, rs.habs, rs.z0n, tb.mflat, tb.vflat, tb.rows.shape[0], 1e-9)
+    return _exact._enumerate_dual_kernel(*args, ()), _exact._enumerate_dual_kernel(*args, tb.counts)
+
+
+@pytest.mark.parametrize(
+    "instance",
+    [("safety", nb, m) for nb in (1, 3, 4) for m in (1, 2, 3)]
+    + [("infeasible", nb, 2) for nb in (1, 3)]
+    + [("generic", n, k) for n, k in ((2, 8), (3, 10), (4, 10), (5, 8))],
+    ids=str,
+)
+def test_enumeration_by_size_groups_gives_the_padded_answer_bit_for_bit(instance):
+    """Each size's sets solved on their own j × j block (`_Table.counts`) choose the same set with the
+    same λ̂, bit for bit, as every set padded to s slots with identity rows (the kernel's reference)."""
+    kind, a, b = instance
+    if kind == "safety":
+        data = safety_qp(1500, a, m=b, seed=a + 10 * b)
+    elif kind == "infeasible":
+        data = infeasible_safety_qp(500, a, seed=a)
+    else:
+        data = generic_qp(500, a, b, seed=a * b)
+    (c0, lam0), (c1, lam1) = _padded_and_grouped(*data)
+    assert torch.equal(c0, c1) and torch.equal(lam0, lam1)
+
+
 # ----------------------------------------------------------------------------------------------------------
 # k = 0, dtypes, devices, shapes
 

@@ -400,19 +400,23 @@ def _select_program(
     rtol: float,
     max_iter: int,
     dual: bool,
+    counts: tuple[int, ...] = (),
 ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
     """The selection (float64, no gradients) from the batch-last problem (`_row_space_t`): `(slot (B, s),
     feasible, optimal, redo, flags)`.
 
     Without `dual`: the dual-feasible candidate of greatest objective of the candidate table (`rows`,
-    every candidate set). With `dual`: the dual method on slots (`support (k, n)`), started from the
-    table's best candidate (`rows`: the sets of at most two rows). `redo`: the samples the repair must
-    enumerate. `flags (2,)`: whether any sample needs the repair and whether some sample's `Q` is not
-    positive definite (one host transfer for both)."""
+    every candidate set; `counts`: its sets of each size, `_exact._Table.counts`). With `dual`: the dual
+    method on slots (`support (k, n)`), started from the table's best candidate (`rows`: the sets of at
+    most two rows). `redo`: the samples the repair must enumerate. `flags (2,)`: whether any sample
+    needs the repair and whether some sample's `Q` is not positive definite (one host transfer for
+    both)."""
     k, n = ht.shape[0], qt.shape[0]
     rs, pd = _row_space_t(Qt, qt, Gt, ht)
     Mt = rs.M.reshape(k * k, -1)
-    chosen, lam = enumerate_dual_kernel_t(Mt, rs.r, rs.habs, rs.z0n, mflat, vflat, rows.shape[0], rtol)
+    chosen, lam = enumerate_dual_kernel_t(
+        Mt, rs.r, rs.habs, rs.z0n, mflat, vflat, rows.shape[0], rtol, counts
+    )
     if not dual:
         slot = rows[chosen].T
         pfeas, valid = _verify_t(rs, slot, rtol)
@@ -524,7 +528,7 @@ def solve_compiled(
         # batch last, transposed here rather than inside the program (see `_row_space_t`)
         Qt, Gt = Q.permute(1, 2, 0).contiguous(), G.permute(1, 2, 0).contiguous()
         qt, ht = q.T.contiguous(), h.T.contiguous()
-        args = (Qt, qt, Gt, ht, tb.rows, tb.mflat, tb.vflat, sup, rtol, iters, dual)
+        args = (Qt, qt, Gt, ht, tb.rows, tb.mflat, tb.vflat, sup, rtol, iters, dual, tb.counts)
         slot, feasible, optimal, redo, flags = select(*args)
         any_redo, not_pd = flags.tolist()
         if not_pd:

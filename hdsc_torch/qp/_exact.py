@@ -195,6 +195,7 @@ class _Table:
     rows: Tensor  # (S, s) long, the rows of each set, padded with k
     mflat: Tensor  # (s·s·S,) long, into [M.flatten(), 1, 0]: M_AA of every set in (s, s, S) order
     vflat: Tensor  # (s·S,) long, into [v, 0]: v_A of every set in (s, S) order
+    counts: tuple[int, ...] = ()  # sets of 0, 1, …, s rows, when the list is ordered by size (else empty)
 
 
 _TABLES: dict[tuple, _Table] = {}
@@ -212,8 +213,13 @@ def _table(sets: tuple[tuple[int, ...], ...], k: int, slots: int, device: torch.
         real = (ri < k) & (rj < k)
         diag = torch.eye(slots, dtype=torch.bool).unsqueeze(-1)
         mflat = torch.where(real, ri * k + rj, torch.where(diag, k * k, k * k + 1))
+        sizes = [len(c) for c in sets]
+        ordered = all(a <= b for a, b in itertools.pairwise(sizes)) and max(sizes, default=0) <= slots
         t = _Table(
-            rows=rows.to(device), mflat=mflat.reshape(-1).to(device), vflat=rows.T.reshape(-1).to(device)
+            rows=rows.to(device),
+            mflat=mflat.reshape(-1).to(device),
+            vflat=rows.T.reshape(-1).to(device),
+            counts=tuple(sizes.count(z) for z in range(slots + 1)) if ordered else (),
         )
         if len(_TABLES) > 256:
             _TABLES.clear()
@@ -278,40 +284,89 @@ def ldl_solve_pivots(m: list[list[Tensor]], rhs: list[Tensor]) -> tuple[list[Ten
 
 
 def _enumerate_dual_kernel(
-    M: Tensor, r: Tensor, habs: Tensor, z0n: Tensor, mflat: Tensor, vflat: Tensor, S: int, rtol: float
+    M: Tensor,
+    r: Tensor,
+    habs: Tensor,
+    z0n: Tensor,
+    mflat: Tensor,
+    vflat: Tensor,
+    S: int,
+    rtol: float,
+    counts: tuple[int, ...] = (),
 ) -> tuple[Tensor, Tensor]:
     """The dual-feasible candidate of greatest objective per sample.
 
     Works in a `(slots, slots, S, B)` layout (each entry of every candidate's `M̂_AA` a contiguous
     `(S, B)` block). Returns `(chosen (B,) long, λ̂ of the chosen set (B, s))`."""
     B, k = r.shape
-    return enumerate_dual_kernel_t(M.reshape(B, k * k).T, r.T, habs.T, z0n, mflat, vflat, S, rtol)
+    return enumerate_dual_kernel_t(M.reshape(B, k * k).T, r.T, habs.T, z0n, mflat, vflat, S, rtol, counts)
 
 
 def enumerate_dual_kernel_t(
-    Mt: Tensor, r: Tensor, habs: Tensor, z0n: Tensor, mflat: Tensor, vflat: Tensor, S: int, rtol: float
+    Mt: Tensor,
+    r: Tensor,
+    habs: Tensor,
+    z0n: Tensor,
+    mflat: Tensor,
+    vflat: Tensor,
+    S: int,
+    rtol: float,
+    counts: tuple[int, ...] = (),
 ) -> tuple[Tensor, Tensor]:
     """`_enumerate_dual_kernel` on batch-last inputs: `Mt (k², B)` (M̂ flattened row-major) and
-    `r, habs (k, B)`."""
+    `r, habs (k, B)`.
+
+    For every candidate set A (padded to s slots with identity rows and r = 0): λ̂_A = M̂_AA⁻¹ r̂_A by the
+    unrolled LDLᵀ, dual feasible when its pivots pass and min λ̂ ≥ −tol, objective Σ λ̂ r̂; the chosen set
+    is the dual-feasible one of greatest objective.
+
+    `counts` (`_Table.counts`: the list ordered by size, `counts[j]` sets of j rows): each size is solved
+    on its j × j block alone. The padded slots of a set of j < s rows add exact zeros to every sum (their
+    off-diagonal entries and λ̂ are 0, their pivots 1), and their tests are implied by the block's: the
+    relative pivot test 1 · min d > `PIVOT_REL` by every real pivot above `PIVOT_TOL`, and λ̂ = 0 ≥ −tol
+    by a tolerance ≥ 0. So the block gives the same bits (`tests/test_qp.py`), for about half the work on
+    the car's 54 sets of at most 3 rows (1 + 8 + 26 + 19 by size). Empty `counts`: every set at s slots."""
     B = r.shape[1]
     s = vflat.shape[0] // S
     one, zero = Mt.new_ones(1, B), Mt.new_zeros(1, B)
-    Ms = torch.cat([Mt, one, zero], 0).index_select(0, mflat).view(s, s, S, B)
-    rs = torch.cat([r, zero], 0).index_select(0, vflat).view(s, S, B)
-    hs = torch.cat([habs, zero], 0).index_select(0, vflat).view(s, S, B)
-    lam, ok = _ldl_solve([[Ms[i, j] for j in range(s)] for i in range(s)], [rs[i] for i in range(s)])
-    lam1, obj, lam_min, hsum = lam[0].abs(), lam[0] * rs[0], lam[0], hs[0]
-    for j in range(1, s):
-        lam1 = lam1 + lam[j].abs()
-        obj = obj + lam[j] * rs[j]
-        lam_min = torch.minimum(lam_min, lam[j])
-        hsum = hsum + hs[j]
-    dfeas = ok & (lam_min >= -(rtol * (z0n + hsum) + LAMBDA_RTOL * lam1))
-    # max over the dual-feasible candidates, without torch.where: the others are pushed to -1e300
-    # (the objective of a singular candidate is finite but meaningless; clamp keeps it far above that).
-    key = obj.clamp(-1e250, 1e250) - (~dfeas).to(obj.dtype) * 1e300
+    Mx = torch.cat([Mt, one, zero], 0)
+    rx, hx = torch.cat([r, zero], 0), torch.cat([habs, zero], 0)
+    mtab, vtab = mflat.view(s, s, S), vflat.view(s, S)
+    groups = [(s, 0, S)]  # (rows per set, first set, end)
+    if counts and len(counts) == s + 1 and sum(counts) == S:
+        ends = [sum(counts[: j + 1]) for j in range(s + 1)]
+        groups = [(j, ends[j] - counts[j], ends[j]) for j in range(s + 1) if counts[j]]
+    keys, lams = [], []
+    for j, a, b in groups:
+        Sg = b - a
+        if j == 0:  # the empty set: λ̂ = 0, objective 0, dual feasible where the tolerance is ≥ 0
+            lam = [Mt.new_zeros(Sg, B)] * s
+            dfeas = -(rtol * z0n) <= 0.0
+            key = torch.zeros_like(lam[0]) - (~dfeas).to(Mt.dtype).expand(Sg, B) * 1e300
+            keys.append(key)
+            lams.append(torch.stack(lam, 0))
+            continue
+        mi = mtab[:j, :j, a:b].reshape(-1)
+        vi = vtab[:j, a:b].reshape(-1)
+        Ms = Mx.index_select(0, mi).view(j, j, Sg, B)
+        rs = rx.index_select(0, vi).view(j, Sg, B)
+        hs = hx.index_select(0, vi).view(j, Sg, B)
+        lam, ok = _ldl_solve([[Ms[i, t] for t in range(j)] for i in range(j)], [rs[i] for i in range(j)])
+        lam1, obj, lam_min, hsum = lam[0].abs(), lam[0] * rs[0], lam[0], hs[0]
+        for t in range(1, j):
+            lam1 = lam1 + lam[t].abs()
+            obj = obj + lam[t] * rs[t]
+            lam_min = torch.minimum(lam_min, lam[t])
+            hsum = hsum + hs[t]
+        dfeas = ok & (lam_min >= -(rtol * (z0n + hsum) + LAMBDA_RTOL * lam1))
+        # max over the dual-feasible candidates, without torch.where: the others are pushed to -1e300
+        # (the objective of a singular candidate is finite but meaningless; clamp keeps it far above that).
+        keys.append(obj.clamp(-1e250, 1e250) - (~dfeas).to(obj.dtype) * 1e300)
+        lams.append(torch.stack(lam + [torch.zeros_like(lam[0])] * (s - j), 0))
+    key = keys[0] if len(keys) == 1 else torch.cat(keys, 0)
+    lam_all = lams[0] if len(lams) == 1 else torch.cat(lams, 1)  # (s, S, B)
     chosen = key.max(0).indices
-    lam_c = torch.stack(lam, 0).gather(1, chosen.view(1, 1, B).expand(s, 1, B)).squeeze(1).T
+    lam_c = lam_all.gather(1, chosen.view(1, 1, B).expand(s, 1, B)).squeeze(1).T
     return chosen, lam_c
 
 
@@ -395,7 +450,9 @@ def _select_enumerate(
     for b0 in range(0, B, chunk):
         sl = slice(b0, min(B, b0 + chunk))
         parts.append(
-            _enumerate_dual_kernel(rs.M[sl], rs.r[sl], rs.habs[sl], rs.z0n[sl], tb.mflat, tb.vflat, S, rtol)
+            _enumerate_dual_kernel(
+                rs.M[sl], rs.r[sl], rs.habs[sl], rs.z0n[sl], tb.mflat, tb.vflat, S, rtol, tb.counts
+            )
         )
     chosen, lam = (torch.cat(t) for t in zip(*parts, strict=True))
     idx = tb.rows[chosen]
@@ -666,7 +723,7 @@ def solve_fixed(p: Problem, tb: _Table, Q_inv: Tensor, rtol: float = 1e-9) -> QP
     # `torch.cond` branch fails AOT autograd's backward in torch 2.13)
     rs = row_space_unchecked(*(t.detach().to(f64) for t in (p.Q, p.q, p.G, p.h, Q_inv)))
     S = tb.rows.shape[0]
-    chosen, lam = _enumerate_dual_kernel(rs.M, rs.r, rs.habs, rs.z0n, tb.mflat, tb.vflat, S, rtol)
+    chosen, lam = _enumerate_dual_kernel(rs.M, rs.r, rs.habs, rs.z0n, tb.mflat, tb.vflat, S, rtol, tb.counts)
     idx = tb.rows[chosen]
     valid = _check_chosen(rs, idx, lam, rtol)
 
