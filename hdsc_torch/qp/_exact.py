@@ -283,6 +283,11 @@ def ldl_solve_pivots(m: list[list[Tensor]], rhs: list[Tensor]) -> tuple[list[Ten
     return x, ok, dmin
 
 
+# the enumeration's size groups (`enumerate_dual_kernel_t`) drop a padded slot's relative pivot test, which
+# every real pivot above PIVOT_TOL implies only while PIVOT_TOL > PIVOT_REL
+assert PIVOT_TOL > PIVOT_REL
+
+
 def _enumerate_dual_kernel(
     M: Tensor,
     r: Tensor,
