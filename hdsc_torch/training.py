@@ -36,7 +36,9 @@ period, next to goal terms of order 0.1: a policy network (mode b) can then buy 
 term with a control that chatters. The pendulum's policy learned to hold its links still by driving its
 motors back and forth with two fifths to two thirds of the box, and drifted off the goal after its
 training horizon; `configs/elastic_pendulum_policy.yaml` sets the weight to 0.2
-(docs/devnotes/closed_loop.md §23).
+(docs/devnotes/closed_loop.md §23). Likewise `goal` at its default weight can be outbid by
+`goal_integral`: the car's policy, for whom arriving early paid more than staying, drove through the goal
+or circled it; `configs/car_three_obstacles_policy.yaml` sets `goal` to 10 (§24).
 
 `goal_window` w > 0 takes `goal` and `rate` as means over the states x_k at t_k ∈ [T − w, T] (the last
 round(w/dt) periods and x_S) instead of at x_S alone: they then ask the closed loop to *stay* at the goal
