@@ -472,6 +472,47 @@ def test_enumeration_by_size_groups_gives_the_padded_answer_bit_for_bit(instance
     assert torch.equal(c0, c1) and torch.equal(lam0, lam1)
 
 
+def _mixed_safety_qp(B: int, n_infeasible: int, seed: int):
+    """`B` safety-shaped QPs (n = 3, 7 rows), the first barrier row infeasible in `n_infeasible` of them
+    (spread over the batch)."""
+    ok, bad = safety_qp(B, 2, seed=seed), infeasible_safety_qp(B, 2, seed=seed)
+    pick = torch.zeros(B, dtype=torch.bool)
+    pick[torch.randperm(B, generator=torch.Generator().manual_seed(seed))[:n_infeasible]] = True
+    return tuple(torch.where(pick.view(-1, *[1] * (a.ndim - 1)), b, a) for a, b in zip(ok, bad, strict=True))
+
+
+@pytest.mark.parametrize("B, n_infeasible", [(100, 0), (100, 1), (100, 32), (100, 33), (100, 70), (20, 5)])
+def test_fixed_list_solver_repairs_the_failed_samples_as_the_eager_backend(B, n_infeasible):
+    """`solve_fixed` (the compiled period's solver) on samples whose chosen set fails to verify: none,
+    at most `FULL_TEST_SAMPLES` (the full test on that many gathered samples), more (the full test on the
+    whole batch), and a batch no larger than `FULL_TEST_SAMPLES`. Every flag and active set is the eager
+    backend's (which gathers the failed samples), `z` agrees to rounding, infeasible samples stay finite;
+    through `torch.compile` (`aot_eager`: the same graph, `torch.cond` nested, without inductor's C++) the
+    answer is the same."""
+    from hdsc_torch.qp import _common, _exact
+
+    assert _exact.FULL_TEST_SAMPLES == 32
+    Q, q, G, h = _mixed_safety_qp(B, n_infeasible, seed=B + n_infeasible)
+    k, n = G.shape[1:]
+    tb = _exact.fixed_table(_exact.candidate_sets(*_exact._structure(G), n), k, n, "cpu")
+
+    def fixed(Q, q, G, h):
+        s = _exact.solve_fixed(_common.Problem(Q, q, G, h), tb, torch.linalg.inv(Q))
+        return s.z, s.feasible, s.optimal, s.active, s.multipliers
+
+    ref = solve(Q, q, G, h, backend="exact", method="enumerate")
+    assert int((~ref.feasible).sum()) == n_infeasible
+    eager = fixed(Q, q, G, h)
+    compiled = torch.compile(fixed, backend="aot_eager", fullgraph=True, dynamic=False)(Q, q, G, h)
+    for z, feasible, optimal, active, lam in (eager, compiled):
+        assert torch.isfinite(z).all() and torch.isfinite(lam).all()
+        assert torch.equal(feasible, ref.feasible) and torch.equal(optimal, ref.optimal)
+        assert torch.equal(active, ref.active)
+        assert rel_err(z[ref.feasible], ref.z[ref.feasible].numpy()).max() <= 1e-10
+    for a, b in zip(eager, compiled, strict=True):
+        torch.testing.assert_close(a, b, rtol=0, atol=1e-12)
+
+
 # ----------------------------------------------------------------------------------------------------------
 # k = 0, dtypes, devices, shapes
 

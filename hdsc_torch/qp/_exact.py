@@ -105,6 +105,10 @@ ENUMERATION_MAX_SETS = 100
 #: Elements per enumeration chunk (bounds the memory of the `(B, S, ·)` stacks).
 _CHUNK_ELEMENTS = 1 << 22
 
+#: `solve_fixed`: when at most this many samples fail to verify, the full test runs on this many samples
+#: gathered from the batch (the failed ones among them) rather than on the whole batch.
+FULL_TEST_SAMPLES = 32
+
 Method = Literal["auto", "enumerate", "dual"]
 
 
@@ -341,15 +345,12 @@ def enumerate_dual_kernel_t(
     if counts and len(counts) == s + 1 and sum(counts) == S:
         ends = [sum(counts[: j + 1]) for j in range(s + 1)]
         groups = [(j, ends[j] - counts[j], ends[j]) for j in range(s + 1) if counts[j]]
-    keys, lams = [], []
+    keys = []
     for j, a, b in groups:
         Sg = b - a
         if j == 0:  # the empty set: λ̂ = 0, objective 0, dual feasible where the tolerance is ≥ 0
-            lam = [Mt.new_zeros(Sg, B)] * s
             dfeas = -(rtol * z0n) <= 0.0
-            key = torch.zeros_like(lam[0]) - (~dfeas).to(Mt.dtype).expand(Sg, B) * 1e300
-            keys.append(key)
-            lams.append(torch.stack(lam, 0))
+            keys.append(Mt.new_zeros(Sg, B) - (~dfeas).to(Mt.dtype).expand(Sg, B) * 1e300)
             continue
         mi = mtab[:j, :j, a:b].reshape(-1)
         vi = vtab[:j, a:b].reshape(-1)
@@ -367,12 +368,14 @@ def enumerate_dual_kernel_t(
         # max over the dual-feasible candidates, without torch.where: the others are pushed to -1e300
         # (the objective of a singular candidate is finite but meaningless; clamp keeps it far above that).
         keys.append(obj.clamp(-1e250, 1e250) - (~dfeas).to(obj.dtype) * 1e300)
-        lams.append(torch.stack(lam + [torch.zeros_like(lam[0])] * (s - j), 0))
     key = keys[0] if len(keys) == 1 else torch.cat(keys, 0)
-    lam_all = lams[0] if len(lams) == 1 else torch.cat(lams, 1)  # (s, S, B)
     chosen = key.max(0).indices
-    lam_c = lam_all.gather(1, chosen.view(1, 1, B).expand(s, 1, B)).squeeze(1).T
-    return chosen, lam_c
+    # λ̂ of the chosen set only, solved again on its s × s matrix (the same arithmetic, so the same bits as
+    # the candidate's, padded slots included): cheaper than keeping every candidate's λ̂ for a gather
+    Mc = Mx.gather(0, mtab.reshape(s * s, S).index_select(1, chosen))  # (s·s, B)
+    rc = rx.gather(0, vtab.index_select(1, chosen))  # (s, B)
+    lam_c, _ = _ldl_solve([[Mc[i * s + t] for t in range(s)] for i in range(s)], [rc[i] for i in range(s)])
+    return chosen, torch.stack(lam_c, -1)
 
 
 def _enumerate_full_kernel(
@@ -741,10 +744,29 @@ def solve_fixed(p: Problem, tb: _Table, Q_inv: Tensor, rtol: float = 1e-9) -> QP
         feasible = (valid | pf2) & ~zero_infeasible
         return torch.where(valid[:, None], idx, rows[c2]), feasible, (valid | v2) & feasible
 
+    K = min(B, FULL_TEST_SAMPLES)
+
+    def few_failed(idx, valid, M, r, habs, z0n, zero_row, zero_infeasible, rows, mflat, vflat):
+        # `full_test` on K samples, the failed ones among them (a stable sort puts 0, failed, first):
+        # every other sample verified, where `full_test` keeps its candidate. Each sample's test reads
+        # only its own data, so the answer is `full_test`'s, at K / B of its cost.
+        sub = torch.argsort(valid.to(torch.uint8), stable=True)[:K]
+        part = (t.index_select(0, sub) for t in (M, r, habs, z0n, zero_row))
+        c2, pf2, v2 = _enumerate_full_kernel(*part, rows, mflat, vflat, rtol)
+        vs = valid.index_select(0, sub)
+        idx = idx.index_copy(0, sub, torch.where(vs[:, None], idx.index_select(0, sub), rows[c2]))
+        feasible = valid.index_copy(0, sub, vs | pf2) & ~zero_infeasible
+        return idx, feasible, valid.index_copy(0, sub, vs | v2) & feasible
+
+    def not_verified(idx, valid, *rest):
+        if K == B:
+            return full_test(idx, valid, *rest)
+        return torch.cond((~valid).sum() <= K, few_failed, full_test, (idx, valid, *rest))
+
     # the full test only where some sample's candidate fails to verify: `torch.cond`, one program
     operands = (idx, valid, rs.M, rs.r, rs.habs, rs.z0n, rs.zero_row, rs.zero_infeasible, tb.rows)
     operands = (*operands, tb.mflat, tb.vflat)
-    idx, feasible, optimal = torch.cond(valid.all(), verified, full_test, operands)
+    idx, feasible, optimal = torch.cond(valid.all(), verified, not_verified, operands)
     mask = idx < k
     idx = torch.where(mask, idx, 0)
     z, lamA = _kkt_row_space(p, Q_inv.to(p.q.dtype), idx, mask)
