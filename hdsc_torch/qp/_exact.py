@@ -717,9 +717,12 @@ def solve_fixed(p: Problem, tb: _Table, Q_inv: Tensor, rtol: float = 1e-9) -> QP
     candidate list (a superset is harmless: a set that is singular in a sample fails its pivot test
     there): the dual-feasible candidate of greatest objective where it verifies, else the full test of
     every candidate. Only when some sample's candidate fails to verify (an infeasible problem, a rounding
-    tie) does the full test run, for the whole batch, kept elementwise where it is needed (the eager path
-    gathers those samples instead, which a fixed-shape program cannot): a `torch.cond`, so that the
-    program stays one graph. `p` must be valid (finite, `Q` positive definite) and `Q_inv` (B, n, n) must
+    tie) does the full test run: on `FULL_TEST_SAMPLES` samples gathered from the batch, the failed ones
+    among them, when at most that many fail (the eager path gathers exactly the failed samples, a shape
+    a fixed-shape program cannot have), else on the whole batch, kept elementwise where it is needed.
+    Nested `torch.cond`s, so that the program stays one graph; on the car's closed-loop QPs (batch
+    1,024) one infeasible sample made its batch's solve about 4× slower before the gathered branch
+    (docs/devnotes/closed_loop.md §26). `p` must be valid (finite, `Q` positive definite) and `Q_inv` (B, n, n) must
     be `Q⁻¹` (the caller knows it: the safety layer's `Q` is block diagonal): nothing is checked here.
 
     No factorisation runs: the row space is one product with `Q_inv`, and the differentiable solve on the
