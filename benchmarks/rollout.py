@@ -313,10 +313,14 @@ def real_qp_table(car: SafetyLearner) -> None:
     ref = [r[0] for r in refs]
     feasible = [torch.as_tensor(r[2]) for r in refs]  # the accuracy is measured where quadprog solves
     infeasible = sum(int((~f).sum()) for f in feasible)
+    holding = sum(bool((~f).any()) for f in feasible)
     print(
         f"{len(inputs)} batches of {inputs[0][1].shape[0]} QPs, {inputs[0][2].shape[1]} rows, "
         f"{inputs[0][1].shape[1]} variables; {infeasible} of the {sum(f.numel() for f in feasible)} QPs "
-        "are infeasible (quadprog), left out of the accuracy column (the layer re-solves them elastically)\n"
+        f"are infeasible (quadprog; in {holding} of the batches), left out of the accuracy column (the layer "
+        "re-solves them elastically). Where a sample's chosen set fails to verify, the fixed list runs its "
+        f"full test on {qp_exact.FULL_TEST_SAMPLES} samples gathered from the batch (the whole batch when "
+        "more fail)\n"
     )
     print(
         "| solver | forward (ms) | forward+backward (ms) | qpth default / this (f+b) "

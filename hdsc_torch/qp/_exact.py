@@ -721,9 +721,10 @@ def solve_fixed(p: Problem, tb: _Table, Q_inv: Tensor, rtol: float = 1e-9) -> QP
     among them, when at most that many fail (the eager path gathers exactly the failed samples, a shape
     a fixed-shape program cannot have), else on the whole batch, kept elementwise where it is needed.
     Nested `torch.cond`s, so that the program stays one graph; on the car's closed-loop QPs (batch
-    1,024) one infeasible sample made its batch's solve about 4× slower before the gathered branch
-    (docs/devnotes/closed_loop.md §26). `p` must be valid (finite, `Q` positive definite) and `Q_inv` (B, n, n) must
-    be `Q⁻¹` (the caller knows it: the safety layer's `Q` is block diagonal): nothing is checked here.
+    1,024) one infeasible sample made its batch's solve about 5× slower before the gathered branch
+    (docs/devnotes/closed_loop.md §26). `p` must be valid (finite, `Q` positive definite) and `Q_inv`
+    (B, n, n) must be `Q⁻¹` (the caller knows it: the safety layer's `Q` is block diagonal): nothing is
+    checked here.
 
     No factorisation runs: the row space is one product with `Q_inv`, and the differentiable solve on the
     chosen set is `_kkt_row_space` (the unrolled LDLᵀ of the selection, now recorded by autograd), the
